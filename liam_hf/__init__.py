@@ -1,0 +1,1 @@
+"""liam-hf: LIAM for ALFRED as a Hugging Face model package."""
