@@ -519,10 +519,16 @@ def load_alfred(
         fingerprint = hashlib.sha256(f"{key}|{_stamp(trials)}|{_CODE_VERSION}".encode()).hexdigest()[:32]
         if report_path:  # the report is written by the generator: make sure it runs
             fingerprint = uuid.uuid4().hex
-        return datasets.Dataset.from_generator(
-            iter_raw_rows, features=FEATURES, gen_kwargs=gen_kwargs, split=datasets.NamedSplit(split),
-            fingerprint=fingerprint, cache_dir=cache_dir,
-        )
+        try:
+            return datasets.Dataset.from_generator(
+                iter_raw_rows, features=FEATURES, gen_kwargs=gen_kwargs, split=datasets.NamedSplit(split),
+                fingerprint=fingerprint, cache_dir=cache_dir,
+            )
+        except datasets.exceptions.DatasetGenerationError as exc:  # surface our error, not the wrapper
+            cause = exc.__cause__
+            if isinstance(cause, (AlfredFormatError, OSError)):
+                raise cause from None
+            raise
     path = Path(source)
     if path.is_dir():
         files = _parquet_files(path, split)
