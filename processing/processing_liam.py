@@ -294,16 +294,21 @@ class LiamProcessor(ProcessorMixin):
 
     @classmethod
     def from_config(cls, config: Any) -> "LiamProcessor":
-        """Build the processor that matches a `LiamConfig` (backbone, granularity, map channels)."""
-        name = getattr(config, "clip_model_name", "") or ""
-        processor = cls.from_open_clip(
-            name,
-            getattr(config, "clip_model_config", None),
-            pretrained=getattr(config, "clip_pretrained", None),
+        """Build the processor that matches a `LiamConfig`: its backbone config (with the pretrained tag's
+        image statistics), language granularity and map channels (None when `use_map` is off)."""
+        clip_model_config = dict(getattr(config, "clip_model_config", None) or {}) or None
+        pretrained = getattr(config, "clip_pretrained", None)
+        tag_cfg = getattr(config, "clip_preprocess_cfg", None)
+        if clip_model_config is not None and tag_cfg:
+            clip_model_config["preprocess_cfg"] = {**(clip_model_config.get("preprocess_cfg") or {}), **tag_cfg}
+            pretrained = None  # its settings are already in tag_cfg
+        return cls.from_open_clip(
+            getattr(config, "clip_model_name", "") or "",
+            clip_model_config,
+            pretrained=pretrained,
             language_granularity=getattr(config, "language_granularity", "word"),
             map_channels=getattr(config, "map_channels", None) if getattr(config, "use_map", True) else None,
         )
-        return processor
 
     # -- language -------------------------------------------------------------------------------
 
