@@ -1,0 +1,193 @@
+"""The `liam` command: demo, pretrain, train, evaluate, predict, push (DESIGN 5.2).
+
+Every option is a field of the command's config dataclass (liam_hf.training.config): `--config FILE`
+loads a file under configs/, and each `--<field>` overrides that field. `--model KEY=VALUE` (repeatable)
+sets a LiamConfig field. Lists take several values (`--splits valid_seen valid_unseen`); `none` clears an
+optional value; booleans have `--x` / `--no-x`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import types
+from typing import Any, Literal, Union, get_args, get_origin
+
+import yaml
+
+from liam_hf.training.config import (
+    ConfigError,
+    DemoConfig,
+    EvalConfig,
+    PredictConfig,
+    PushConfig,
+    TrainConfig,
+    field_types,
+    load_config,
+)
+
+COMMANDS: dict[str, tuple[type, str]] = {
+    "demo": (DemoConfig, "run the whole pipeline offline on synthetic data and print the results table"),
+    "pretrain": (TrainConfig, "contrastive pre-training: --stage image-action (stage 1) or triple (stage 2)"),
+    "train": (TrainConfig, "end-to-end action-prediction training with frozen CLIP"),
+    "evaluate": (EvalConfig, "teacher-forced metrics + baselines (or Table 1 matching for pre-training models)"),
+    "predict": (PredictConfig, "roll the agent out on episodes without a plan, write actions per task id"),
+    "push": (PushConfig, "upload model + processor + model card to the Hub (--dry-run writes the folder)"),
+}
+
+
+def _none_or(conv: Any) -> Any:
+    def parse(text: str) -> Any:
+        return None if text.lower() in ("none", "null") else conv(text)
+
+    parse.__name__ = getattr(conv, "__name__", "value")
+    return parse
+
+
+def _scalar(tp: Any) -> tuple[Any, list[Any] | None, bool]:
+    """(converter, choices, optional) of a field type."""
+    optional = False
+    origin = get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        optional = len(args) < len(get_args(tp))
+        tp = args[0] if len(args) == 1 else tp
+        origin = get_origin(tp)
+    if origin is Literal:
+        return str, list(get_args(tp)), optional
+    if tp in (int, float, str):
+        return tp, None, optional
+    return str, None, optional
+
+
+def _parse_model_item(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--model expects KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value)
+
+
+def add_config_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """One `--<field>` option per dataclass field (defaults suppressed: only given options override)."""
+    parser.add_argument("--config", default=None, help="config file (YAML or JSON) under configs/")
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        tp = field_types(cls)[f.name]
+        flag = "--" + f.name
+        alias = "--" + f.name.replace("_", "-")
+        names = [flag] if alias == flag else [flag, alias]
+        help_text = f.metadata.get("help", "")
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        help_text += f" (default: {default!r})" if default not in (None, [], {}) else ""
+        origin = get_origin(tp)
+        inner_types = [a for a in get_args(tp) if a is not type(None)] if origin in (Union, types.UnionType) else []
+        if f.name == "model":
+            parser.add_argument(flag, dest="model", action="append", type=_parse_model_item,
+                                default=argparse.SUPPRESS, metavar="KEY=VALUE",
+                                help="LiamConfig field, repeatable (e.g. --model use_map=false)")
+        elif f.name == "resume":
+            parser.add_argument(*names, dest=f.name, nargs="?", const="latest", default=argparse.SUPPRESS,
+                                help=help_text + "; bare --resume = latest")
+        elif tp is bool:
+            parser.add_argument(*names, dest=f.name, action=argparse.BooleanOptionalAction,
+                                default=argparse.SUPPRESS, help=help_text)
+        elif origin is list or (inner_types and get_origin(inner_types[0]) is list):
+            list_tp = tp if origin is list else inner_types[0]
+            (inner,) = get_args(list_tp)
+            parser.add_argument(*names, dest=f.name, nargs="*", type=inner, default=argparse.SUPPRESS,
+                                help=help_text)
+        else:
+            conv, choices, optional = _scalar(tp)
+            parser.add_argument(*names, dest=f.name, type=_none_or(conv) if optional else conv, choices=choices,
+                                default=argparse.SUPPRESS, help=help_text,
+                                metavar=None if choices else f.name.upper())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `liam` parser with its six subcommands."""
+    parser = argparse.ArgumentParser(prog="liam", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (cls, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=f"liam {name}: {help_text}. {cls.__doc__}")
+        if name == "pretrain":
+            p.add_argument("--stage", required=True, choices=["image-action", "triple"],
+                           help="pre-training stage (DESIGN 1.6 / 1.7)")
+            add_config_options(p, cls, skip=("stage",))
+        elif name == "train":
+            add_config_options(p, cls, skip=("stage",))
+        else:
+            add_config_options(p, cls)
+    return parser
+
+
+def overrides_from_args(ns: argparse.Namespace) -> dict[str, Any]:
+    """The options given on the command line, as config field overrides."""
+    values = {k: v for k, v in vars(ns).items() if k not in ("command", "config")}
+    if "model" in values:
+        values["model"] = dict(values["model"])
+    return values
+
+
+def config_from_args(ns: argparse.Namespace) -> Any:
+    """Config of the subcommand: its file plus the command-line overrides."""
+    cls = COMMANDS[ns.command][0]
+    overrides = overrides_from_args(ns)
+    if ns.command == "train":
+        overrides["stage"] = "train"
+    cfg = load_config(cls, ns.config, overrides)
+    if ns.command == "pretrain" and cfg.stage not in ("image-action", "triple"):
+        raise ConfigError(f"pretrain needs stage image-action or triple, got {cfg.stage!r}")
+    return cfg
+
+
+def run_command(command: str, cfg: Any) -> Any:
+    """Run one subcommand with a loaded config."""
+    if command in ("train", "pretrain"):
+        from liam_hf.training.trainer import run_from_env, train
+
+        run_from_env()
+        out = train(cfg)
+        print(f"saved to {out}")
+        return out
+    if command == "evaluate":
+        from liam_hf.evaluation.evaluate import evaluate
+        from liam_hf.evaluation.report import results_table
+
+        results = evaluate(cfg)
+        print(results_table(results))
+        return results
+    if command == "predict":
+        from liam_hf.evaluation.evaluate import predict
+
+        out = predict(cfg)
+        print(f"wrote actions for {len(out)} episodes to {cfg.output}")
+        return out
+    if command == "push":
+        from liam_hf.training.push import push
+
+        return push(cfg)
+    if command == "demo":
+        from liam_hf.training.demo import run_demo
+
+        return run_demo(cfg)
+    raise ValueError(f"unknown command {command!r}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `liam` console script."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(ns)
+    except ConfigError as exc:
+        parser.exit(2, f"liam {ns.command}: error: {exc}\n")
+    run_command(ns.command, cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

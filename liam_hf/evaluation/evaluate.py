@@ -1,0 +1,262 @@
+"""`liam evaluate` and `liam predict` (DESIGN 5.3).
+
+- Action-prediction models: teacher-forced per-step accuracy, macro-F1, per-class P/R/F1 and a confusion
+  matrix per split, beside the action-history baselines fitted on the train split, on the same steps.
+- Pre-training models: Table 1's matching accuracies (I2A among the unique actions of batches of 64 pairs;
+  T2I in batches of 3 episodes of at most 21 frames). The batches are a seeded shuffle of the split;
+  incomplete last batches are dropped (unless the split has less than one batch).
+- `model_path` may also be `open_clip:<name>[:<pretrained tag or file>]`, a zero-shot model (Table 1's
+  zero-shot rows).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from liam_hf.evaluation.baselines import HistoryBaseline
+from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
+from liam_hf.evaluation.report import results_table, write_results
+from liam_hf.processing.processing_liam import NUM_REAL_ACTIONS, action_id
+from liam_hf.training.checkpoint import CheckpointError
+from liam_hf.training.collators import EpisodeCollator, PairCollator, pair_index
+from liam_hf.training.config import EvalConfig, PredictConfig
+from liam_hf.training.trainer import TRAINING_CONFIG_FILE, frame_counts, load_rows, model_kind
+
+logger = logging.getLogger(__name__)
+
+ZERO_SHOT_PREFIX = "open_clip:"
+
+
+def load_model(path: str, stage: str | None = None) -> tuple[str, torch.nn.Module, Any, dict[str, Any]]:
+    """(kind, model, processor, training config) of a saved folder or an `open_clip:<name>[:tag]` spec."""
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+    from liam_hf.processing.processing_liam import LiamProcessor
+
+    if path.startswith(ZERO_SHOT_PREFIX):
+        name, _, tag = path[len(ZERO_SHOT_PREFIX):].partition(":")
+        model = LiamForContrastivePretraining.from_open_clip(name, pretrained=tag or None,
+                                                             pretraining_stage=stage or "triple")
+        return "pretraining", model, LiamProcessor.from_config(model.config), {}
+    kind = model_kind(path)
+    cls = LiamForContrastivePretraining if kind == "pretraining" else LiamForActionPrediction
+    model = cls.from_pretrained(path)
+    try:
+        processor = LiamProcessor.from_pretrained(path)
+    except (OSError, ValueError):
+        processor = LiamProcessor.from_config(model.config)
+    train_cfg_file = Path(path) / TRAINING_CONFIG_FILE
+    train_cfg = json.loads(train_cfg_file.read_text()) if train_cfg_file.is_file() else {}
+    return kind, model, processor, train_cfg
+
+
+def _autocast(precision: str) -> Any:
+    if precision == "no":
+        return torch.autocast("cpu", enabled=False)
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.autocast(device, dtype=dtype)
+
+
+@torch.no_grad()
+def teacher_forced_predictions(model: torch.nn.Module, processor: Any, rows: Any, *, batch_size: int = 8,
+                               map_object_classes: tuple[str, ...] = (), max_frames: int | None = None,
+                               mixed_precision: str = "bf16") -> tuple[np.ndarray, np.ndarray]:
+    """(y_true, y_pred) over every real step of every row; predictions are the argmax over the 13 real
+    actions with the true previous actions fed in."""
+    model.eval()
+    device = next(model.parameters()).device
+    collate = EpisodeCollator(processor, use_images=model.config.use_images, use_map=model.config.use_map,
+                              map_object_classes=map_object_classes, max_frames=max_frames)
+    truth, preds = [], []
+    for start in range(0, len(rows), batch_size):
+        batch = collate([rows[i] for i in range(start, min(start + batch_size, len(rows)))])
+        labels = batch.pop("labels")
+        batch.pop("object_labels", None)
+        batch = {k: v.to(device) for k, v in batch.items()}
+        with _autocast(mixed_precision):
+            logits = model(**batch).action_logits
+        pred = logits[..., :NUM_REAL_ACTIONS].float().argmax(-1).cpu()
+        mask = labels != -100
+        truth.append(labels[mask].numpy())
+        preds.append(pred[mask].numpy())
+    return np.concatenate(truth), np.concatenate(preds)
+
+
+def fit_baselines(train_actions: list[list[str]], orders: list[int]) -> list[HistoryBaseline]:
+    """Action-history baselines fitted on the train split's action sequences."""
+    return [HistoryBaseline(k).fit(train_actions) for k in orders]
+
+
+def baseline_metrics(baselines: list[HistoryBaseline], actions: list[list[str]],
+                     max_frames: int | None = None) -> dict[str, dict[str, float]]:
+    """accuracy / macro-F1 of each baseline on the (capped) action sequences of a split."""
+    out = {}
+    for b in baselines:
+        truth, pred = [], []
+        for seq in actions:
+            ids = [action_id(a) for a in (seq[:max_frames] if max_frames else seq)]
+            truth += ids
+            pred += b.predict(ids)
+        m = action_metrics(truth, pred)
+        out[b.name] = {"accuracy": m["accuracy"], "macro_f1": m["macro_f1"]}
+    return out
+
+
+def _shuffled(n: int, seed: int) -> list[int]:
+    return np.random.default_rng(seed).permutation(n).tolist()
+
+
+def _batches(order: list[Any], size: int) -> list[list[Any]]:
+    full = [order[i:i + size] for i in range(0, len(order) - size + 1, size)]
+    return full or ([order] if order else [])
+
+
+@torch.no_grad()
+def matching_accuracies(model: torch.nn.Module, processor: Any, rows: Any, *, pairs_per_batch: int = 64,
+                        episodes_per_batch: int = 3, max_frames: int = 21, seed: int = 0,
+                        mixed_precision: str = "bf16") -> dict[str, float]:
+    """Table 1: I2A among the unique actions of batches of `pairs_per_batch` pairs; T2I (triple-stage models)
+    in batches of `episodes_per_batch` episodes capped at `max_frames` frames. Fractions in [0, 1]."""
+    model.eval()
+    device = next(model.parameters()).device
+    result: dict[str, float] = {}
+    stage = model.config.pretraining_stage
+    counts = frame_counts(rows)
+    pairs = pair_index({"actions": rows["actions"], "num_frames": counts})
+    if not pairs:
+        raise ValueError("no consecutive frame pairs to match (does the split have frames?)")
+    collate = PairCollator(processor)
+    correct = total = 0.0
+    try:
+        model.config.pretraining_stage = "image-action"  # the pair batches carry no text
+        for batch_units in _batches([pairs[i] for i in _shuffled(len(pairs), seed)], pairs_per_batch):
+            batch = collate([(rows[int(i)], int(t)) for i, t in batch_units])
+            batch = {k: v.to(device) for k, v in batch.items()}
+            with _autocast(mixed_precision):
+                out = model(**batch)
+            correct += float(out.i2a_accuracy) * len(batch_units)
+            total += len(batch_units)
+    finally:
+        model.config.pretraining_stage = stage
+    result["i2a_accuracy"] = correct / total
+    result["i2a_pairs"] = int(total)
+    if stage == "triple":
+        collate_ep = EpisodeCollator(processor, use_images=True, use_map=False, max_frames=max_frames,
+                                     with_labels=False)
+        correct = total = 0.0
+        for batch_rows in _batches(_shuffled(len(rows), seed), episodes_per_batch):
+            batch = collate_ep([rows[int(i)] for i in batch_rows])
+            batch = {k: v.to(device) for k, v in batch.items()}
+            with _autocast(mixed_precision):
+                out = model(**batch)
+            correct += float(out.t2i_accuracy) * len(batch_rows)
+            total += len(batch_rows)
+        result["t2i_accuracy"] = correct / total
+        result["t2i_episodes"] = int(total)
+    return result
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run `liam evaluate`; writes results.json, results.md and confusion matrices into cfg.output_dir."""
+    if not cfg.model_path:
+        raise CheckpointError("model_path is not set")
+    kind, model, processor, train_cfg = load_model(cfg.model_path)
+    classes = tuple(cfg.map_object_classes if cfg.map_object_classes is not None
+                    else train_cfg.get("map_object_classes", []))
+    out = Path(cfg.output_dir)
+    results: dict[str, Any] = {}
+    baselines = None
+    if kind == "action":
+        train_rows = load_rows(cfg.data_source, cfg.train_split, annotations="all",
+                               max_episodes=cfg.max_train_episodes)
+        train_actions = [a for a in train_rows["actions"] if a]
+        if not train_actions:
+            raise ValueError(f"{cfg.data_source} split {cfg.train_split!r} has no actions to fit baselines on")
+        baselines = fit_baselines(train_actions, cfg.baseline_orders)
+    for split in cfg.splits:
+        rows = load_rows(cfg.data_source, split, annotations=cfg.annotations, max_episodes=cfg.max_episodes)
+        if len(rows) == 0:
+            raise ValueError(f"{cfg.data_source} split {split!r} is empty")
+        if kind == "pretraining":
+            results[split] = {"matching": matching_accuracies(
+                model, processor, rows, pairs_per_batch=cfg.pairs_per_batch,
+                episodes_per_batch=cfg.episodes_per_batch, max_frames=cfg.matching_max_frames, seed=cfg.seed,
+                mixed_precision=cfg.mixed_precision)}
+            continue
+        if any(len(a) == 0 for a in rows["actions"]):
+            raise ValueError(f"{cfg.data_source} split {split!r} has episodes without actions: teacher-forced "
+                             "evaluation needs the expert actions (use `liam predict` for test splits)")
+        y_true, y_pred = teacher_forced_predictions(
+            model, processor, rows, batch_size=cfg.batch_size, map_object_classes=classes,
+            max_frames=cfg.max_frames, mixed_precision=cfg.mixed_precision)
+        m = action_metrics(y_true, y_pred)
+        m["baselines"] = baseline_metrics(baselines, list(rows["actions"]), cfg.max_frames)
+        m["num_episodes"] = len(rows)
+        if cfg.confusion_matrix:
+            png = save_confusion_matrix(confusion_matrix(y_true, y_pred), out / f"confusion_{split}.png",
+                                        title=f"{split}: confusion matrix (row-normalised)")
+            m["confusion_matrix_png"] = png.name
+        results[split] = m
+    write_results(results, out)
+    return results
+
+
+def predict(cfg: PredictConfig) -> dict[str, list[str]]:
+    """Roll LiamAgent out on each episode (its own actions fed back); writes {task_id: [actions]} as JSON.
+
+    There is no simulator here: the frame of step t is the episode's recorded frame t where one exists (the
+    last one after that), and the semantic map of step t is dead-reckoned from the predicted actions.
+    """
+    from liam_hf.agent import LiamAgent
+    from liam_hf.data import semantic_maps
+    from liam_hf.processing.processing_liam import STOP_ACTION
+    from liam_hf.training.collators import decode_frame, instruction_of
+
+    if not cfg.model_path:
+        raise CheckpointError("model_path is not set")
+    kind, model, processor, train_cfg = load_model(cfg.model_path)
+    if kind != "action":
+        raise CheckpointError(f"{cfg.model_path} is a pre-training model; `liam predict` needs a trained "
+                              "LiamForActionPrediction (the output of `liam train`)")
+    classes = tuple(cfg.map_object_classes if cfg.map_object_classes is not None
+                    else train_cfg.get("map_object_classes", []))
+    rows = load_rows(cfg.data_source, cfg.split, annotations=cfg.annotations, max_episodes=cfg.max_episodes)
+    if len(rows) == 0:
+        raise ValueError(f"{cfg.data_source} split {cfg.split!r} is empty")
+    model.eval()
+    agent = LiamAgent(model, processor)
+    out: dict[str, list[str]] = {}
+    for i in range(len(rows)):
+        row = rows[i]
+        frames = row["frames"]
+        if model.config.use_images and not frames:
+            raise ValueError(f"episode {row['task_id']} has no frames but the model uses images "
+                             "(train with model.use_images=false for data without pixels)")
+        agent.reset(instruction_of(row))
+        done: list[str] = []
+        for t in range(cfg.max_steps):
+            frame = decode_frame(frames[min(t, len(frames) - 1)]) if model.config.use_images else None
+            smap = None
+            if model.config.use_map:
+                smap = semantic_maps(row, object_classes=classes, actions=done + [STOP_ACTION])[t]
+            with torch.no_grad():
+                step = agent.act(frame, semantic_map=smap)
+            done.append(step.action)
+            if step.action == STOP_ACTION:
+                break
+        key = row["task_id"] if cfg.annotations == "first" else f"{row['task_id']}:{row['annotation_index']}"
+        out[key] = done
+    path = Path(cfg.output)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+    return out
+
+
+__all__ = ["evaluate", "predict", "matching_accuracies", "teacher_forced_predictions", "fit_baselines",
+           "baseline_metrics", "results_table", "load_model"]

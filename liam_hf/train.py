@@ -1,0 +1,40 @@
+"""`python -m liam_hf.train` / `accelerate launch -m liam_hf.train` / `torchrun -m liam_hf.train`.
+
+The options of `liam train` plus `--stage` (train, image-action or triple; default: the config file's, else
+train). Each process under torchrun / accelerate launch runs this same entry point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from liam_hf.cli import add_config_options, overrides_from_args
+from liam_hf.training.config import ConfigError, TrainConfig, load_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser with every TrainConfig field as an option."""
+    parser = argparse.ArgumentParser(prog="python -m liam_hf.train", description=__doc__.split("\n\n")[0])
+    add_config_options(parser, TrainConfig)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse, load the config, train; a config error exits with status 2 before anything runs."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        cfg = load_config(TrainConfig, ns.config, overrides_from_args(ns))
+    except ConfigError as exc:
+        parser.exit(2, f"liam_hf.train: error: {exc}\n")
+    from liam_hf.training.trainer import run_from_env, train
+
+    run_from_env()
+    out = train(cfg)
+    print(f"saved to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""Batches for the three stages, built from `load_alfred` rows through `LiamProcessor`.
+
+- `EpisodeCollator`: whole episodes (end-to-end training, triple pre-training, evaluation): instruction,
+  frames (or cached CLIP features), actions, objects and semantic maps.
+- `PairCollator`: image-action pre-training samples, two consecutive frames and the action between them,
+  given to the model as episodes of two steps whose first action is the pair's action.
+
+Frames are kept undecoded in the dataset (`Image(decode=False)`) and only the frames a batch needs are
+decoded, so a pair costs two JPEG decodes, not a whole episode.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from liam_hf.processing.processing_liam import PAD_ACTION_ID, STOP_ACTION, action_id
+
+#: Keys of a processor batch that the models' forward passes do not take.
+NON_MODEL_KEYS = ("lengths",)
+
+
+def decode_frame(frame: Any) -> Image.Image:
+    """A frame from a dataset row (decoded PIL image, or {"bytes", "path"} when undecoded) as RGB PIL."""
+    if isinstance(frame, Image.Image):
+        return frame.convert("RGB")
+    if isinstance(frame, dict):
+        if frame.get("bytes"):
+            return Image.open(io.BytesIO(frame["bytes"])).convert("RGB")
+        if frame.get("path"):
+            return Image.open(frame["path"]).convert("RGB")
+    if isinstance(frame, np.ndarray):
+        return Image.fromarray(frame).convert("RGB")
+    raise ValueError(f"cannot read a frame from {type(frame).__name__}")
+
+
+def instruction_of(row: dict[str, Any]) -> list[str]:
+    """Goal sentence first, then the step instructions (DESIGN 1.1)."""
+    return [row["goal"], *row["instructions"]]
+
+
+def episode_length(row: dict[str, Any], max_frames: int | None = None) -> int:
+    """Steps of an episode: its actions, else its frames (capped at `max_frames`)."""
+    n = len(row["actions"]) or len(row["frames"])
+    return min(n, max_frames) if max_frames else n
+
+
+class EpisodeCollator:
+    """Rows -> model inputs for whole episodes (labels included when the rows have actions)."""
+
+    def __init__(self, processor: Any, *, use_images: bool = True, use_map: bool = True,
+                 map_object_classes: Sequence[str] = (), max_frames: int | None = None,
+                 features: Any = None, text_features: bool = True, with_labels: bool = True) -> None:
+        self.processor = processor
+        self.use_images = use_images
+        self.use_map = use_map
+        self.map_object_classes = tuple(map_object_classes)
+        self.max_frames = max_frames
+        self.features = features  # FeatureLookup or None
+        self.text_features = text_features
+        self.with_labels = with_labels
+
+    def maps_of(self, row: dict[str, Any], n: int) -> np.ndarray:
+        """Semantic maps of the first `n` steps (DESIGN 4.2)."""
+        from liam_hf.data import semantic_maps
+
+        return np.asarray(semantic_maps(row, object_classes=self.map_object_classes)[:n], dtype=np.float32)
+
+    def __call__(self, rows: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+        lengths = [episode_length(r, self.max_frames) for r in rows]
+        kwargs: dict[str, Any] = {"instructions": [instruction_of(r) for r in rows], "return_tensors": "pt"}
+        have_actions = all(len(r["actions"]) for r in rows)
+        if have_actions:
+            kwargs["actions"] = [list(r["actions"][:n]) for r, n in zip(rows, lengths)]
+            if self.with_labels:
+                kwargs["objects"] = [list(r["objects"][:n]) for r, n in zip(rows, lengths)]
+        use_cached_images = self.features is not None and self.use_images
+        if self.use_images and not use_cached_images:
+            kwargs["frames"] = [[decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths)]
+        if self.use_map:
+            kwargs["maps"] = [self.maps_of(r, n) for r, n in zip(rows, lengths)]
+        if not have_actions and "frames" not in kwargs and "maps" not in kwargs:
+            raise ValueError("episodes without actions need frames or maps to know their length")
+        batch = dict(self.processor(**kwargs))
+        for key in NON_MODEL_KEYS:
+            batch.pop(key, None)
+        if not self.with_labels:
+            batch.pop("labels", None)
+            batch.pop("object_labels", None)
+        if self.features is not None:
+            batch.update(self.features.batch(rows, lengths, images=self.use_images, text=self.text_features))
+            if self.text_features:
+                batch.pop("input_ids", None)
+        return batch
+
+
+class PairCollator:
+    """(row, t) samples -> episodes of two frames whose first action is a_t (image-action pre-training)."""
+
+    def __init__(self, processor: Any) -> None:
+        self.processor = processor
+
+    def __call__(self, samples: list[tuple[dict[str, Any], int]]) -> dict[str, torch.Tensor]:
+        frames = [[decode_frame(r["frames"][t]), decode_frame(r["frames"][t + 1])] for r, t in samples]
+        pixel_values = self.processor.preprocess_images([f for pair in frames for f in pair])
+        if not isinstance(pixel_values, torch.Tensor):
+            pixel_values = torch.as_tensor(np.asarray(pixel_values))
+        pixel_values = pixel_values.reshape(len(samples), 2, *pixel_values.shape[1:])
+        actions = torch.tensor([[action_id(r["actions"][t], f"{r.get('task_id', '?')} step {t}"), PAD_ACTION_ID]
+                                for r, t in samples], dtype=torch.long)
+        return {"pixel_values": pixel_values, "action_ids": actions,
+                "step_mask": torch.ones(len(samples), 2, dtype=torch.long)}
+
+
+def pair_index(rows: Any, max_frames: int | None = None) -> list[tuple[int, int]]:
+    """(row, t) for every consecutive frame pair with a real action between them (stop and pad excluded)."""
+    out = []
+    for i, (actions, nframes) in enumerate(zip(rows["actions"], rows["num_frames"])):
+        n = min(len(actions), nframes)
+        if max_frames:
+            n = min(n, max_frames)
+        for t in range(n - 1):
+            if actions[t] != STOP_ACTION:
+                out.append((i, t))
+    return out

@@ -1,0 +1,554 @@
+"""The accelerate training loop shared by the three stages (DESIGN 5.1).
+
+One optimisation step consumes a *global batch* of `batch_size * gradient_accumulation_steps * world_size`
+samples (pairs for image-action, episodes otherwise). The data order is a pure function of (seed, epoch): a
+seeded permutation per epoch, cut into global batches, each cut into micro-batches of `batch_size`, rank r
+taking micro-batches r*A .. r*A+A-1. Because the order never depends on the number of processes or on
+where a run started, `--resume` jumps straight to step k (no replay of consumed batches) and a 2-process run
+sees the same global batches as a 1-process run.
+
+Losses are normalised over the global batch: for `train` the action / object / progress sums are divided by
+the step counts of the whole global batch (all-reduced), so 2 x 8 episodes, 1 x 16 and 1 x 8 with two
+accumulation steps give the same gradient. A contrastive loss is not a sum over samples (its matrix spans
+the batch), so in pre-training the unit is one contrastive batch of `batch_size`, and a global step averages
+the `world_size * A` batch losses: 2 processes equal 1 process with twice the accumulation steps.
+
+Dropout and other randomness are reseeded at every step from (seed, step, rank), so a resumed run replays
+exactly; RNG states are also saved by `save_state`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from liam_hf.training.checkpoint import (
+    CheckpointError,
+    check_resumable,
+    latest_checkpoint,
+    read_checkpoint,
+    write_checkpoint,
+)
+from liam_hf.training.collators import EpisodeCollator, PairCollator, episode_length
+from liam_hf.training.config import ConfigError, TrainConfig, config_to_dict, save_config
+
+logger = logging.getLogger(__name__)
+
+TRAINING_CONFIG_FILE = "training_config.json"
+INTERACTION_IDS = (5, 11)  # inclusive range of the interaction action ids (DESIGN 6.1)
+
+
+class DataError(ValueError):
+    """A dataset that cannot be trained on (empty, no actions, no frames where frames are needed)."""
+
+
+# --- model loading ---------------------------------------------------------------------------------------
+
+
+def read_model_folder(path: str | Path) -> dict[str, Any]:
+    """config.json of a saved LIAM model folder, with a clear error for anything else."""
+    path = Path(path)
+    cfg_file = path / "config.json"
+    if not cfg_file.is_file():
+        raise CheckpointError(f"{path} is not a saved model folder (no config.json)")
+    cfg = json.loads(cfg_file.read_text(encoding="utf-8"))
+    if cfg.get("model_type") != "liam":
+        raise CheckpointError(f"{path} holds a {cfg.get('model_type')!r} model ({cfg.get('architectures')}), "
+                              "not a LIAM model (model_type 'liam')")
+    return cfg
+
+
+def model_kind(path: str | Path) -> str:
+    """'pretraining' or 'action' for a saved LIAM model folder."""
+    archs = read_model_folder(path).get("architectures") or []
+    if "LiamForContrastivePretraining" in archs:
+        return "pretraining"
+    if "LiamForActionPrediction" in archs:
+        return "action"
+    raise CheckpointError(f"{path}: unknown LIAM architecture {archs}")
+
+
+def build_model(cfg: TrainConfig) -> tuple[torch.nn.Module, Any]:
+    """The model of the stage (fresh from open_clip, or initialised from `init_from`) and its processor."""
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+    from liam_hf.processing.processing_liam import LiamProcessor
+
+    kwargs = dict(cfg.model)
+    name = kwargs.pop("clip_model_name", "ViT-B-32")
+    pretrained = kwargs.pop("clip_pretrained", None)
+    if cfg.stage in ("image-action", "triple"):
+        kwargs["pretraining_stage"] = cfg.stage
+        if cfg.init_from:
+            if model_kind(cfg.init_from) != "pretraining":
+                raise CheckpointError(f"init_from={cfg.init_from} is an action-prediction model; pre-training "
+                                      "continues from a LiamForContrastivePretraining folder")
+            model = LiamForContrastivePretraining.from_pretrained(cfg.init_from, **kwargs)
+        else:
+            model = LiamForContrastivePretraining.from_open_clip(name, pretrained=pretrained, **kwargs)
+    else:
+        if cfg.init_from:
+            kind = model_kind(cfg.init_from)
+            if kind == "pretraining":
+                model = LiamForActionPrediction.from_pretraining(cfg.init_from, **kwargs)
+            else:
+                model = LiamForActionPrediction.from_pretrained(cfg.init_from, **kwargs)
+        else:
+            model = LiamForActionPrediction.from_open_clip(name, pretrained=pretrained, **kwargs)
+    processor = LiamProcessor.from_config(model.config)
+    return model, processor
+
+
+# --- data --------------------------------------------------------------------------------------------------
+
+
+def load_rows(source: str | None, split: str, *, annotations: str = "all", streaming: bool = False,
+              max_episodes: int | None = None) -> Any:
+    """`load_alfred` rows with frames left undecoded (decoded per batch), capped at `max_episodes`."""
+    import datasets
+
+    from liam_hf.data import load_alfred
+
+    if not source:
+        raise ConfigError("data_source is not set (an ALFRED json_2.1.0 folder, Parquet folder or Hub id)")
+    rows = load_alfred(source, split, streaming=streaming, annotations=annotations)
+    rows = rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
+    if max_episodes is not None:
+        rows = rows.take(max_episodes) if streaming else rows.select(range(min(max_episodes, len(rows))))
+    return rows
+
+
+def check_rows(rows: Any, cfg: TrainConfig, where: str) -> None:
+    """Refuse data that cannot train this stage, before any step runs (map-style: all rows; stream: first)."""
+    if hasattr(rows, "__len__"):
+        if len(rows) == 0:
+            raise DataError(f"{where} is empty: no episodes to train on")
+        actions = rows["actions"]
+        num_frames = None
+    else:
+        first = next(iter(rows.take(1)), None)
+        if first is None:
+            raise DataError(f"{where} is empty: no episodes to train on")
+        actions = [first["actions"]]
+        num_frames = [len(first["frames"])]
+    missing = sum(1 for a in actions if len(a) == 0)
+    if missing:
+        raise DataError(f"{where}: {missing} of {len(actions)} episodes have no actions (a split without a plan, "
+                        "e.g. tests_seen?); training needs expert actions")
+    needs_frames = cfg.stage != "train" or cfg.model.get("use_images", True)
+    if needs_frames:
+        if num_frames is None:
+            num_frames = frame_counts(rows)
+        short = sum(1 for n, a in zip(num_frames, actions) if n < len(a))
+        if short:
+            hint = (" set model.use_images=false to train without pixels" if cfg.stage == "train"
+                    else " pre-training needs frames")
+            raise DataError(f"{where}: {short} of {len(actions)} episodes have fewer frames than actions;{hint}")
+
+
+def frame_counts(rows: Any) -> list[int]:
+    """Number of frames per row, read from the Arrow column without decoding any image."""
+    import pyarrow.compute as pc
+
+    out: list[int] = []
+    for table in rows.select_columns(["frames"]).with_format("arrow").iter(batch_size=1024):
+        out += pc.list_value_length(table.column("frames")).to_pylist()
+    return out
+
+
+# --- the batch plan -------------------------------------------------------------------------------------------
+
+
+class BatchPlan:
+    """Global data order: which units (row indices or (row, t) pairs) each micro-batch of each step holds."""
+
+    def __init__(self, units: Sequence[Any], batch_size: int, accumulation: int, world_size: int, seed: int):
+        if not units:
+            raise DataError("no training samples")
+        self.units = list(units)
+        self.batch_size, self.accumulation, self.world_size, self.seed = batch_size, accumulation, world_size, seed
+        self.global_batch = batch_size * accumulation * world_size
+        self.steps_per_epoch = max(1, math.ceil(len(self.units) / self.global_batch))
+        self._perm: tuple[int, np.ndarray] | None = None
+
+    def _permutation(self, epoch: int) -> np.ndarray:
+        if self._perm is None or self._perm[0] != epoch:
+            rng = np.random.default_rng([self.seed, epoch])
+            self._perm = (epoch, rng.permutation(len(self.units)))
+        return self._perm[1]
+
+    def micro_batch(self, step: int, rank: int, micro: int) -> list[Any]:
+        """Units of micro-batch `micro` (0..A-1) of process `rank` at optimisation step `step`."""
+        epoch, within = divmod(step, self.steps_per_epoch)
+        perm = self._permutation(epoch)
+        start = within * self.global_batch + (rank * self.accumulation + micro) * self.batch_size
+        return [self.units[perm[(start + j) % len(perm)]] for j in range(self.batch_size)]
+
+
+class _PlanDataset(torch.utils.data.Dataset):
+    """Item k = the collated micro-batch k of this rank, counting from `start_step` (for DataLoader workers)."""
+
+    def __init__(self, plan: BatchPlan, rows: Any, collate: Any, rank: int, start_step: int, end_step: int,
+                 pairs: bool) -> None:
+        self.plan, self.rows, self.collate, self.rank = plan, rows, collate, rank
+        self.start, self.end, self.pairs = start_step, end_step, pairs
+
+    def __len__(self) -> int:
+        return (self.end - self.start) * self.plan.accumulation
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        step, micro = divmod(k, self.plan.accumulation)
+        units = self.plan.micro_batch(self.start + step, self.rank, micro)
+        if self.pairs:
+            return self.collate([(self.rows[int(i)], int(t)) for i, t in units])
+        return self.collate([self.rows[int(i)] for i in units])
+
+
+def _stream_micro_batches(rows: Any, collate: Any, batch_size: int, pairs: bool, max_frames: int | None,
+                          skip: int) -> Iterator[dict[str, torch.Tensor]]:
+    """Micro-batches from this node's share of a stream, epoch after epoch, skipping the first `skip`."""
+    epoch, produced = 0, 0
+    while True:
+        if hasattr(rows, "set_epoch"):
+            rows.set_epoch(epoch)
+        buf: list[Any] = []
+        empty = True
+        for row in rows:
+            empty = False
+            units = ([(row, t) for t in range(episode_length(row, max_frames) - 1)
+                      if row["actions"][t] != "<<stop>>"] if pairs else [row])
+            for u in units:
+                buf.append(u)
+                if len(buf) == batch_size:
+                    if produced >= skip:
+                        yield collate(buf)
+                    produced += 1
+                    buf = []
+        if empty:
+            raise DataError("this process's share of the stream is empty (fewer shards than processes?)")
+        epoch += 1
+
+
+# --- schedule and losses -----------------------------------------------------------------------------------------
+
+
+def cosine_lambda(total_steps: int, warmup_steps: int, min_ratio: float):
+    """LR multiplier: linear warm-up, then cosine from 1 to `min_ratio` at `total_steps`."""
+
+    def fn(step: int) -> float:
+        if warmup_steps and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return fn
+
+
+def action_loss_sums(outputs: Any, batch: dict[str, torch.Tensor], config: Any) -> dict[str, torch.Tensor]:
+    """Sums and counts of the three `train` loss terms (DESIGN 1.5), to be normalised over the global batch."""
+    labels = batch["labels"]
+    logits = outputs.action_logits.float()
+    a_mask = labels != -100
+    out = {"action_sum": F.cross_entropy(logits.flatten(0, 1), labels.flatten(), ignore_index=-100,
+                                         reduction="sum"),
+           "action_n": a_mask.sum()}
+    obj = batch.get("object_labels")
+    if obj is not None and config.object_loss_weight:
+        o_mask = obj != -100
+        if config.object_loss_steps == "interaction":
+            o_mask &= (labels >= INTERACTION_IDS[0]) & (labels <= INTERACTION_IDS[1])
+        target = torch.where(o_mask, obj, torch.full_like(obj, -100))
+        out["object_sum"] = F.cross_entropy(outputs.object_logits.float().flatten(0, 1), target.flatten(),
+                                            ignore_index=-100, reduction="sum")
+        out["object_n"] = o_mask.sum()
+    if outputs.progress is not None and config.progress_loss_weight:
+        step_mask = batch.get("step_mask")
+        step_mask = a_mask if step_mask is None else step_mask.bool()
+        n = step_mask.sum(1, keepdim=True).clamp(min=1)
+        t = torch.arange(step_mask.shape[1], device=step_mask.device)[None, :]
+        target = ((t + 1) / n).float()
+        err = (outputs.progress.float() - target) ** 2
+        out["progress_sum"] = (err * step_mask).sum()
+        out["progress_n"] = step_mask.sum()
+    return out
+
+
+def combine_losses(sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor], config: Any) -> torch.Tensor:
+    """L = CE_a + w_o CE_o + w_p MSE with each term's sum divided by the (global) count."""
+    loss = sums["action_sum"] / counts["action_n"].clamp(min=1)
+    if "object_sum" in sums:
+        loss = loss + config.object_loss_weight * sums["object_sum"] / counts["object_n"].clamp(min=1)
+    if "progress_sum" in sums:
+        loss = loss + config.progress_loss_weight * sums["progress_sum"] / counts["progress_n"].clamp(min=1)
+    return loss
+
+
+# --- the loop ---------------------------------------------------------------------------------------------------
+
+
+def make_accelerator(cfg: TrainConfig) -> Any:
+    """Accelerator for this machine: CPU ranks under torchrun use gloo (accelerate needs cpu=True for that)."""
+    from accelerate import Accelerator
+    from accelerate.utils import ProjectConfiguration
+
+    on_cpu = not torch.cuda.is_available()
+    project = ProjectConfiguration(project_dir=cfg.output_dir, logging_dir=str(Path(cfg.output_dir) / "logs"))
+    return Accelerator(mixed_precision=cfg.mixed_precision, cpu=on_cpu, project_config=project,
+                       log_with=None if cfg.log_with == "none" else cfg.log_with)
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def _resolve_resume(cfg: TrainConfig) -> Path | None:
+    if not cfg.resume:
+        return None
+    if cfg.resume == "latest":
+        path = latest_checkpoint(cfg.output_dir)
+        if path is None:
+            raise CheckpointError(f"--resume latest: no complete checkpoint in {cfg.output_dir}")
+    else:
+        path = Path(cfg.resume)
+    _, saved = read_checkpoint(path)
+    check_resumable(saved, config_to_dict(cfg), str(path))
+    return path
+
+
+def _hparams(cfg: TrainConfig) -> dict[str, Any]:
+    out = {}
+    for k, v in config_to_dict(cfg).items():
+        out[k] = v if isinstance(v, (int, float, str, bool)) else json.dumps(v)
+    return out
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Run one stage; returns the output folder (a `save_pretrained` model + processor).
+
+    Every check (config values, resume checkpoint, init model, dataset) runs before the first step.
+    """
+    from tqdm.auto import tqdm
+
+    if cfg.batch_size is None:
+        cfg = cfg.resolved()
+    out = Path(cfg.output_dir)
+    resume_dir = _resolve_resume(cfg)
+    rows = load_rows(cfg.data_source, cfg.train_split, annotations=cfg.annotations, streaming=cfg.streaming,
+                     max_episodes=cfg.max_episodes)
+    where = f"{cfg.data_source} split {cfg.train_split!r}"
+    check_rows(rows, cfg, where)
+
+    accelerator = make_accelerator(cfg)
+    rank, world = accelerator.process_index, accelerator.num_processes
+    torch.manual_seed(cfg.seed)
+    model, processor = build_model(cfg)
+    config = model.config
+    pairs = cfg.stage == "image-action"
+
+    features = None
+    if cfg.stage == "train" and cfg.use_feature_cache != "never":
+        from liam_hf.training.features import feature_lookup
+
+        features = feature_lookup(cfg, model, processor, rows, accelerator)
+    if pairs:
+        collate = PairCollator(processor)
+    else:
+        collate = EpisodeCollator(
+            processor, use_images=config.use_images if cfg.stage == "train" else True,
+            use_map=config.use_map and cfg.stage == "train", map_object_classes=cfg.map_object_classes,
+            max_frames=cfg.max_frames, features=features, with_labels=cfg.stage == "train")
+
+    if cfg.streaming:
+        if cfg.max_steps is None:
+            raise ConfigError("streaming data has no length: set max_steps")
+        plan = None
+        total_steps = cfg.max_steps
+    else:
+        if pairs:
+            from liam_hf.training.collators import pair_index
+
+            counts = frame_counts(rows)
+            units = [u for u in pair_index({"actions": rows["actions"], "num_frames": counts}, cfg.max_frames)]
+        else:
+            units = list(range(len(rows)))
+        plan = BatchPlan(units, cfg.batch_size, cfg.gradient_accumulation_steps, world, cfg.seed)
+        total_steps = cfg.max_steps or cfg.num_epochs * plan.steps_per_epoch
+
+    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if not trainable:
+        raise ConfigError("the model has no trainable parameters")
+    decay = [p for n, p in trainable if p.ndim >= 2 and "temperature" not in n and "logit_scale" not in n]
+    no_decay = [p for n, p in trainable if not (p.ndim >= 2 and "temperature" not in n and "logit_scale" not in n)]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.learning_rate, betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_epsilon)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, cosine_lambda(total_steps, cfg.warmup_steps, cfg.min_learning_rate / cfg.learning_rate))
+    model, optimizer = accelerator.prepare(model, optimizer)
+    accelerator.register_for_checkpointing(scheduler)  # stepped by us once per optimisation step
+
+    start_step = 0
+    if resume_dir is not None:
+        accelerator.load_state(str(resume_dir))
+        start_step = int(read_checkpoint(resume_dir)[0]["step"])
+        logger.info("resumed from %s at step %d", resume_dir, start_step)
+    end_step = total_steps if cfg.stop_after_steps is None else min(total_steps, cfg.stop_after_steps)
+
+    accum = cfg.gradient_accumulation_steps
+    if plan is not None:
+        loader = torch.utils.data.DataLoader(
+            _PlanDataset(plan, rows, collate, rank, start_step, end_step, pairs), batch_size=None,
+            shuffle=False, num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(cfg.seed))
+        batches: Iterator[dict[str, torch.Tensor]] = iter(loader)
+    else:
+        from datasets.distributed import split_dataset_by_node
+
+        shard = split_dataset_by_node(rows, rank=rank, world_size=world) if world > 1 else rows
+        batches = _stream_micro_batches(shard, collate, cfg.batch_size, pairs, cfg.max_frames,
+                                        skip=start_step * accum)
+
+    if cfg.log_with != "none":
+        accelerator.init_trackers("liam", config=_hparams(cfg))
+    unwrapped = accelerator.unwrap_model(model)
+    is_main = accelerator.is_main_process
+    bar = tqdm(total=total_steps, initial=start_step, disable=not (is_main and cfg.progress_bar),
+               desc=f"{cfg.stage}", unit="step", dynamic_ncols=True)
+    model.train()
+    t_last, samples_since = time.perf_counter(), 0
+    step = start_step
+    saved_at = -1
+    run_config = config_to_dict(cfg)
+    device = accelerator.device
+
+    def save(step_now: int) -> None:
+        write_checkpoint(out, step_now, lambda d: accelerator.save_state(str(d)),
+                         {"step": step_now, "total_steps": total_steps, "world_size": world,
+                          "global_batch": cfg.batch_size * accum * world},
+                         run_config, is_main=is_main, barrier=accelerator.wait_for_everyone,
+                         keep=cfg.save_total_limit)
+
+    while step < end_step:
+        torch.manual_seed(cfg.seed * 1_000_003 + step * 1009 + rank)
+        micro = [_to_device(next(batches), device) for _ in range(accum)]
+        log: dict[str, float] = {}
+        if cfg.stage == "train":
+            outputs_list = []
+            sums_list = []
+            for i, batch in enumerate(micro):
+                ctx = accelerator.no_sync(model) if i < accum - 1 else _nullcontext()
+                with ctx:
+                    outputs = model(**batch)
+                    sums = action_loss_sums(outputs, batch, config)
+                    outputs_list.append(outputs)
+                    sums_list.append(sums)
+                    if i == 0:  # counts of the global batch are needed before the first backward
+                        counts = _global_counts(micro, config, accelerator)
+                    loss = combine_losses(sums, counts, config) * world
+                    accelerator.backward(loss)
+            step_loss = torch.stack([combine_losses(s, counts, config) for s in sums_list]).sum().detach()
+            step_loss = accelerator.reduce(step_loss, reduction="sum")
+            n_samples = sum(int(b["action_ids"].shape[0]) for b in micro)
+            outputs_list.clear()
+        else:
+            losses, i2a, t2i = [], [], []
+            for i, batch in enumerate(micro):
+                ctx = accelerator.no_sync(model) if i < accum - 1 else _nullcontext()
+                with ctx:
+                    outputs = model(**batch)
+                    accelerator.backward(outputs.loss / accum)
+                losses.append(outputs.loss.detach().float())
+                if getattr(outputs, "i2a_accuracy", None) is not None:
+                    i2a.append(torch.as_tensor(outputs.i2a_accuracy, dtype=torch.float32).detach())
+                if getattr(outputs, "t2i_accuracy", None) is not None:
+                    t2i.append(torch.as_tensor(outputs.t2i_accuracy, dtype=torch.float32).detach())
+            step_loss = accelerator.reduce(torch.stack(losses).mean().to(device), reduction="mean")
+            if i2a:
+                log["i2a_accuracy"] = float(accelerator.reduce(torch.stack(i2a).mean().to(device), "mean"))
+            if t2i:
+                log["t2i_accuracy"] = float(accelerator.reduce(torch.stack(t2i).mean().to(device), "mean"))
+            n_samples = sum(int(b["action_ids"].shape[0]) for b in micro)
+        if cfg.max_grad_norm is not None:
+            grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            log["grad_norm"] = float(grad_norm)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        if hasattr(unwrapped, "clamp_temperature"):
+            unwrapped.clamp_temperature()
+        step += 1
+        samples_since += n_samples * world
+        loss_value = float(step_loss)
+        if not math.isfinite(loss_value):
+            raise FloatingPointError(f"loss became {loss_value} at step {step}")
+        log.update({"loss": loss_value, "lr": scheduler.get_last_lr()[0]})
+        if step % cfg.logging_steps == 0 or step == end_step:
+            now = time.perf_counter()
+            log["samples_per_s"] = samples_since / max(now - t_last, 1e-9)
+            t_last, samples_since = now, 0
+            if cfg.log_with != "none":
+                accelerator.log(log, step=step)
+        bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{log['lr']:.2e}",
+                        **({"samples/s": f"{log['samples_per_s']:.1f}"} if "samples_per_s" in log else {}))
+        bar.update(1)
+        if cfg.save_steps and step % cfg.save_steps == 0:
+            save(step)
+            saved_at = step
+    bar.close()
+
+    if step < total_steps:  # stopped early on purpose (stop_after_steps): leave a checkpoint to resume
+        if saved_at != step:
+            save(step)
+        accelerator.end_training()
+        return out
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        accelerator.unwrap_model(model).save_pretrained(out)
+        processor.save_pretrained(out)
+        save_config(cfg, out / TRAINING_CONFIG_FILE)
+    accelerator.wait_for_everyone()
+    accelerator.end_training()
+    return out
+
+
+class _nullcontext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+
+def _global_counts(micro: list[dict[str, torch.Tensor]], config: Any, accelerator: Any) -> dict[str, torch.Tensor]:
+    """Step counts of each loss term over every micro-batch of every process (the global batch)."""
+    a = o = p = 0
+    for batch in micro:
+        labels = batch["labels"]
+        a_mask = labels != -100
+        a = a + a_mask.sum()
+        obj = batch.get("object_labels")
+        if obj is not None:
+            o_mask = obj != -100
+            if config.object_loss_steps == "interaction":
+                o_mask &= (labels >= INTERACTION_IDS[0]) & (labels <= INTERACTION_IDS[1])
+            o = o + o_mask.sum()
+        sm = batch.get("step_mask")
+        p = p + (a_mask.sum() if sm is None else sm.bool().sum())
+    counts = torch.stack([torch.as_tensor(x, device=accelerator.device) for x in (a, o, p)]).float()
+    counts = accelerator.reduce(counts, reduction="sum")
+    return {"action_n": counts[0], "object_n": counts[1], "progress_n": counts[2]}
+
+
+def run_from_env() -> None:
+    """Make each rank use one thread unless told otherwise (2 ranks on 2 cores: DESIGN 7)."""
+    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
