@@ -1,0 +1,213 @@
+"""LIAM configuration (DESIGN sections 1 and 3).
+
+Copied beside saved weights as remote code: imports only transformers, open_clip and the standard library.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from transformers import PretrainedConfig
+
+#: OpenAI CLIP's image normalisation, used when the open_clip config carries no preprocess_cfg.
+OPENAI_CLIP_MEAN: tuple[float, float, float] = (0.48145466, 0.4578275, 0.40821073)
+OPENAI_CLIP_STD: tuple[float, float, float] = (0.26862954, 0.26130258, 0.27577711)
+
+LANGUAGE_GRANULARITIES = ("word", "sentence", "token")
+OBJECT_LOSS_STEPS = ("interaction", "all")
+PRETRAINING_STAGES = ("image-action", "triple")
+
+
+def lookup_open_clip_config(name: str) -> dict[str, Any]:
+    """The open_clip model config dict shipped for `name` (a deep copy); clear error when unknown."""
+    import open_clip
+
+    cfg = open_clip.get_model_config(name)
+    if cfg is None:
+        raise ValueError(
+            f"clip_model_name={name!r} is not an open_clip model config; pass clip_model_config=<dict> "
+            f"or one of open_clip.list_models() (e.g. 'ViT-B-32', 'RN50', 'MobileCLIP2-S0')"
+        )
+    return copy.deepcopy(cfg)
+
+
+class LiamConfig(PretrainedConfig):
+    r"""Configuration of the LIAM models.
+
+    The defaults are the paper's. `clip_model_config` is the open_clip model config dict (looked up from
+    `clip_model_name` when None) and is saved with the model, so the architecture rebuilds offline.
+
+    Args:
+        clip_model_name: open_clip model name (informative once `clip_model_config` is set).
+        clip_model_config: open_clip model config dict (`embed_dim`, `vision_cfg`, `text_cfg`, ...).
+        clip_pretrained: the open_clip pretrained tag or checkpoint file the CLIP weights came from (recorded only;
+            nothing is downloaded by the config or the model constructor).
+        clip_preprocess_cfg: image preprocessing of the pretrained tag (`size`, `mean`, `std`, ...), if any.
+        hidden_size, num_hidden_layers, num_attention_heads, intermediate_size: the fusion Transformer.
+        hidden_act: feed-forward activation of the fusion Transformer ("relu" as torch's / E.T.'s encoder).
+        dropout: dropout of the fusion Transformer (residual branches, feed-forward) and of its input.
+        attention_dropout: dropout on the attention weights.
+        adapter_hidden_size, adapter_dropout: the adapter's bottleneck branch (256, 0.5).
+        use_map, map_channels, map_size: semantic-map input (C x 60 x 60).
+        use_images: False replaces every frame feature by one learned vector (data without pixels).
+        language_granularity: "word", "sentence" or "token" (DESIGN 1.2).
+        num_input_actions: how many previous action tokens a step attends to (0 = all).
+        object_loss_weight, progress_loss_weight: loss weights (0.1 each).
+        object_loss_steps: "interaction" (E.T., default) or "all" (also NoObject steps).
+        pretraining_stage: "image-action" (stage 1) or "triple" (stage 2).
+        triple_alpha: stage-2 weight of the image-action loss, `L = (1 - a) L_TI + a L_IA`.
+        temperature_init, temperature_min, temperature_max: the image-action temperature and its clamp.
+        freeze_clip: keep the CLIP towers frozen (and in eval mode) in LiamForActionPrediction.
+        num_actions, num_objects, pad_action_id, stop_action_id: vocabulary sizes and special ids (DESIGN 6).
+        max_position_embeddings: length of the sinusoidal position table (E.T.: 1250).
+    """
+
+    model_type = "liam"
+
+    def __init__(
+        self,
+        clip_model_name: str = "ViT-B-32",
+        clip_model_config: dict[str, Any] | None = None,
+        clip_pretrained: str | None = None,
+        clip_preprocess_cfg: dict[str, Any] | None = None,
+        hidden_size: int = 768,
+        num_hidden_layers: int = 2,
+        num_attention_heads: int = 8,
+        intermediate_size: int = 768,
+        hidden_act: str = "relu",
+        dropout: float = 0.1,
+        attention_dropout: float = 0.1,
+        adapter_hidden_size: int = 256,
+        adapter_dropout: float = 0.5,
+        use_map: bool = True,
+        map_channels: int = 4,
+        map_size: int = 60,
+        use_images: bool = True,
+        language_granularity: str = "word",
+        num_input_actions: int = 1,
+        object_loss_weight: float = 0.1,
+        progress_loss_weight: float = 0.1,
+        object_loss_steps: str = "interaction",
+        pretraining_stage: str = "image-action",
+        triple_alpha: float = 0.8,
+        temperature_init: float = 0.07,
+        temperature_min: float = 0.01,
+        temperature_max: float = 100.0,
+        freeze_clip: bool = True,
+        num_actions: int = 14,
+        num_objects: int = 82,
+        pad_action_id: int = 13,
+        stop_action_id: int = 12,
+        max_position_embeddings: int = 1250,
+        layer_norm_eps: float = 1e-5,
+        initializer_range: float = 0.02,
+        tie_word_embeddings: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        if clip_model_config is None:
+            clip_model_config = lookup_open_clip_config(clip_model_name)
+        if not isinstance(clip_model_config, dict) or "vision_cfg" not in clip_model_config:
+            raise ValueError(
+                "clip_model_config must be an open_clip model config dict with 'embed_dim', 'vision_cfg' and "
+                f"'text_cfg'; got {type(clip_model_config).__name__}"
+            )
+        if language_granularity not in LANGUAGE_GRANULARITIES:
+            raise ValueError(f"language_granularity={language_granularity!r}; expected one of {LANGUAGE_GRANULARITIES}")
+        if object_loss_steps not in OBJECT_LOSS_STEPS:
+            raise ValueError(f"object_loss_steps={object_loss_steps!r}; expected one of {OBJECT_LOSS_STEPS}")
+        if pretraining_stage not in PRETRAINING_STAGES:
+            raise ValueError(f"pretraining_stage={pretraining_stage!r}; expected one of {PRETRAINING_STAGES}")
+        if hidden_size % num_attention_heads != 0:
+            raise ValueError(
+                f"hidden_size ({hidden_size}) must be a multiple of num_attention_heads ({num_attention_heads})"
+            )
+        if num_input_actions < 0:
+            raise ValueError(f"num_input_actions must be >= 0 (0 = all previous actions); got {num_input_actions}")
+        if not 0.0 <= triple_alpha <= 1.0:
+            raise ValueError(f"triple_alpha must be in [0, 1]; got {triple_alpha}")
+        self.clip_model_name = clip_model_name
+        self.clip_model_config = copy.deepcopy(clip_model_config)
+        self.clip_pretrained = clip_pretrained
+        self.clip_preprocess_cfg = copy.deepcopy(clip_preprocess_cfg)
+        self.hidden_size = hidden_size
+        self.num_hidden_layers = num_hidden_layers
+        self.num_attention_heads = num_attention_heads
+        self.intermediate_size = intermediate_size
+        self.hidden_act = hidden_act
+        self.dropout = dropout
+        self.attention_dropout = attention_dropout
+        self.adapter_hidden_size = adapter_hidden_size
+        self.adapter_dropout = adapter_dropout
+        self.use_map = use_map
+        self.map_channels = map_channels
+        self.map_size = map_size
+        self.use_images = use_images
+        self.language_granularity = language_granularity
+        self.num_input_actions = num_input_actions
+        self.object_loss_weight = object_loss_weight
+        self.progress_loss_weight = progress_loss_weight
+        self.object_loss_steps = object_loss_steps
+        self.pretraining_stage = pretraining_stage
+        self.triple_alpha = triple_alpha
+        self.temperature_init = temperature_init
+        self.temperature_min = temperature_min
+        self.temperature_max = temperature_max
+        self.freeze_clip = freeze_clip
+        self.num_actions = num_actions
+        self.num_objects = num_objects
+        self.pad_action_id = pad_action_id
+        self.stop_action_id = stop_action_id
+        self.max_position_embeddings = max_position_embeddings
+        self.layer_norm_eps = layer_norm_eps
+        self.initializer_range = initializer_range
+        super().__init__(tie_word_embeddings=tie_word_embeddings, **kwargs)
+
+    # --- what the processor needs -----------------------------------------------------------------
+
+    def _preprocess_cfg(self) -> dict[str, Any]:
+        cfg: dict[str, Any] = {}
+        cfg.update(self.clip_model_config.get("preprocess_cfg") or {})
+        cfg.update(self.clip_preprocess_cfg or {})
+        return cfg
+
+    @property
+    def clip_embed_dim(self) -> int:
+        """Width of the CLIP joint embedding space (the adapters' input)."""
+        return int(self.clip_model_config["embed_dim"])
+
+    @property
+    def image_size(self) -> int:
+        """Square input resolution of the CLIP image tower."""
+        size = self.clip_model_config["vision_cfg"].get("image_size", 224)
+        if isinstance(size, (list, tuple)):
+            if len(set(size)) != 1:
+                raise ValueError(f"non-square CLIP image_size {size} is not supported")
+            size = size[0]
+        return int(size)
+
+    @property
+    def image_mean(self) -> list[float]:
+        """Per-channel mean of CLIP's image normalisation."""
+        return [float(v) for v in self._preprocess_cfg().get("mean", OPENAI_CLIP_MEAN)]
+
+    @property
+    def image_std(self) -> list[float]:
+        """Per-channel std of CLIP's image normalisation."""
+        return [float(v) for v in self._preprocess_cfg().get("std", OPENAI_CLIP_STD)]
+
+    @property
+    def image_interpolation(self) -> str:
+        """Resize interpolation of CLIP's image preprocessing ("bicubic" by default)."""
+        return str(self._preprocess_cfg().get("interpolation", "bicubic"))
+
+    @property
+    def image_resize_mode(self) -> str:
+        """Resize mode of CLIP's image preprocessing ("shortest" side, then centre crop, by default)."""
+        return str(self._preprocess_cfg().get("resize_mode", "shortest"))
+
+    @property
+    def context_length(self) -> int:
+        """Token length of one CLIP text row (77)."""
+        text_cfg = self.clip_model_config.get("text_cfg") or {}
+        return int(text_cfg.get("context_length", 77))

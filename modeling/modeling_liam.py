@@ -1,0 +1,1302 @@
+"""LIAM models (DESIGN section 1): CLIP encoders, adapters, the fusion Transformer with a key/value cache,
+the action-prediction heads and the two contrastive pre-training objectives.
+
+Copied beside saved weights as remote code: imports only torch, transformers, open_clip and this package
+(relative imports).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import PreTrainedModel
+from transformers import initialization as init
+from transformers.activations import ACT2FN
+from transformers.utils import ModelOutput
+
+from .configuration_liam import LiamConfig, lookup_open_clip_config
+
+#: Modality types of the fusion tokens (ViLT-style type embedding, DESIGN 1.3).
+TOKEN_LANGUAGE, TOKEN_FRAME, TOKEN_ACTION, TOKEN_MAP = 0, 1, 2, 3
+#: Interaction actions (ids 5-11 of DESIGN 6.1): the steps that carry an object.
+INTERACTION_ACTION_IDS = tuple(range(5, 12))
+
+
+# =================================================================================================
+# open_clip backbone
+# =================================================================================================
+
+
+def build_open_clip_model(clip_model_config: dict[str, Any]) -> nn.Module:
+    """Construct the open_clip model class for a config dict, as open_clip's factory picks it.
+
+    `open_clip.create_model` is not used: it moves the model to a device, which fails on the meta device that
+    `from_pretrained` builds on. No weights are downloaded (timm / HF towers are built without their weights).
+    """
+    import open_clip.model as oc_model
+
+    cfg = copy.deepcopy(clip_model_config)
+    cfg.pop("preprocess_cfg", None)
+    if "audio_cfg" in cfg or "multimodal_cfg" in cfg:
+        raise ValueError(
+            "clip_model_config describes an audio / captioning open_clip model (audio_cfg / multimodal_cfg); "
+            "LIAM needs a CLIP image + text model"
+        )
+    vision_cfg = cfg.setdefault("vision_cfg", {})
+    text_cfg = cfg.setdefault("text_cfg", {})
+    if "timm_model_name" in vision_cfg:
+        vision_cfg["timm_model_pretrained"] = False
+    if "hf_model_name" in text_cfg:
+        text_cfg["hf_model_pretrained"] = False
+    custom_text = (
+        bool(cfg.pop("custom_text", False))
+        or "hf_model_name" in text_cfg
+        or text_cfg.get("text_arch") == "modern"
+        or bool(text_cfg.get("variable_text", False))
+    )
+    model_class = oc_model.CustomTextCLIP if custom_text else oc_model.CLIP
+    model = model_class(**cfg)
+    for module in model.modules():
+        module._liam_clip_module = True  # _init_weights leaves open_clip's own initialisation alone
+    return model
+
+
+def rebuild_open_clip_buffers(clip: nn.Module) -> None:
+    """Recompute open_clip's non-persistent buffers (the text tower's causal `attn_mask`).
+
+    They are not saved, so `from_pretrained` (which builds on the meta device) leaves them uninitialised.
+    """
+    from open_clip.transformer import TextTransformer
+
+    for module in clip.modules():
+        mask = getattr(module, "attn_mask", None)
+        if not isinstance(mask, torch.Tensor) or "attn_mask" not in getattr(module, "_buffers", {}):
+            continue
+        if isinstance(module, TextTransformer):
+            length = module.num_pos
+        else:
+            length = module.positional_embedding.shape[0]
+        causal = torch.full((length, length), float("-inf")).triu_(1)
+        device = mask.device if mask.device.type != "meta" else module.positional_embedding.device
+        module._buffers["attn_mask"] = causal.to(device=device, dtype=mask.dtype)
+
+
+def load_open_clip_state_dict(path: str) -> dict[str, torch.Tensor]:
+    """Read an open_clip checkpoint file: safetensors, or `torch.load(weights_only=True)` (never a free pickle)."""
+    from open_clip.factory import load_state_dict
+
+    try:
+        state_dict = load_state_dict(str(path), device="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - re-raised with the file named
+        raise ValueError(
+            f"could not read open_clip weights from {path}: {err} (only safetensors files and plain tensor "
+            "checkpoints are accepted; arbitrary pickles are refused)"
+        ) from err
+    if not isinstance(state_dict, dict) or not all(isinstance(v, torch.Tensor) for v in state_dict.values()):
+        raise ValueError(f"{path} does not hold a state dict of tensors")
+    return state_dict
+
+
+def load_clip_weights(clip: nn.Module, state_dict: dict[str, torch.Tensor], source: str, name: str) -> None:
+    """Load open_clip weights into `clip`, with a clear error naming the file and what does not fit."""
+    from open_clip.model import convert_to_custom_text_state_dict
+
+    if "positional_embedding" in state_dict and not hasattr(clip, "positional_embedding"):
+        state_dict = convert_to_custom_text_state_dict(state_dict)
+    expected = clip.state_dict()
+    for key in ("logit_scale", "logit_bias"):
+        if key in state_dict and key in expected and state_dict[key].ndim != expected[key].ndim:
+            state_dict[key] = state_dict[key].reshape(expected[key].shape)
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    mismatched = [
+        f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in expected
+        if k in state_dict and state_dict[k].shape != expected[k].shape
+    ]
+    if missing or unexpected or mismatched:
+
+        def _few(items: list[str]) -> str:
+            return f"{items[:8]}{' ...' if len(items) > 8 else ''} ({len(items)})"
+
+        raise ValueError(
+            f"the weights in {source} do not fit the open_clip architecture {name!r}: "
+            f"missing keys {_few(missing)}, unexpected keys {_few(unexpected)}, shape mismatches {_few(mismatched)}"
+        )
+    clip.load_state_dict(state_dict, strict=True)
+
+
+def resolve_open_clip_pretrained(name: str, pretrained: str) -> tuple[str, dict[str, Any]]:
+    """A local checkpoint file, or an open_clip pretrained tag (downloaded: the only place anything downloads).
+
+    Returns the file path and the tag's preprocessing / architecture settings ({} for a local file).
+    """
+    import open_clip
+
+    if os.path.isfile(pretrained):
+        return pretrained, {}
+    tag_cfg = open_clip.get_pretrained_cfg(name, pretrained)
+    if not tag_cfg:
+        raise ValueError(
+            f"pretrained={pretrained!r} is neither an existing file nor an open_clip pretrained tag of {name!r}; "
+            f"tags: {open_clip.list_pretrained_tags_by_model(name)}"
+        )
+    path = open_clip.download_pretrained(tag_cfg)
+    extra = {k: tag_cfg[k] for k in ("mean", "std", "interpolation", "resize_mode") if k in tag_cfg}
+    if "quick_gelu" in tag_cfg:
+        extra["quick_gelu"] = tag_cfg["quick_gelu"]
+    return path, extra
+
+
+def _pooled_image(output: Any) -> torch.Tensor:
+    if isinstance(output, (tuple, list)):
+        output = output[0]
+    if isinstance(output, dict):
+        output = output.get("image_features", next(iter(output.values())))
+    return output
+
+
+def encode_text_tokens(clip: nn.Module, input_ids: torch.Tensor) -> torch.Tensor:
+    """Projected hidden state of every token, (N, L) ids -> (N, L, D_clip) (the "token" granularity)."""
+    from open_clip.transformer import TextTransformer
+
+    if hasattr(clip, "text"):
+        tower = clip.text
+        if not isinstance(tower, TextTransformer) or tower.cls_emb is not None:
+            raise ValueError(
+                f"language_granularity='token' needs open_clip's native text transformer; this backbone's text tower "
+                f"is {type(tower).__name__}"
+            )
+        x, attn_mask = tower._embeds(input_ids)
+        x = tower.transformer(x, attn_mask=attn_mask)
+        x = tower.ln_final(x)
+        projection = tower.text_projection
+    else:
+        cast_dtype = clip.transformer.get_cast_dtype()
+        length = input_ids.shape[1]
+        x = clip.token_embedding(input_ids).to(cast_dtype) + clip.positional_embedding[:length].to(cast_dtype)
+        mask = clip.attn_mask[:length, :length] if clip.attn_mask is not None else None
+        x = clip.transformer(x, attn_mask=mask)
+        x = clip.ln_final(x)
+        projection = clip.text_projection
+    if projection is None:
+        return x
+    if isinstance(projection, nn.Linear):
+        return projection(x)
+    return x @ projection
+
+
+# =================================================================================================
+# Building blocks
+# =================================================================================================
+
+
+class LiamAdapter(nn.Module):
+    """CLIP feature -> hidden: `GELU(Linear(d, h))` plus `LN(Dropout(Linear(GELU(Linear(d, 256)))))`."""
+
+    def __init__(self, in_dim: int, config: LiamConfig) -> None:
+        super().__init__()
+        self.shortcut = nn.Linear(in_dim, config.hidden_size)
+        self.down = nn.Linear(in_dim, config.adapter_hidden_size)
+        self.up = nn.Linear(config.adapter_hidden_size, config.hidden_size)
+        self.act = nn.GELU()
+        self.dropout = nn.Dropout(config.adapter_dropout)
+        self.norm = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        branch = self.norm(self.dropout(self.up(self.act(self.down(features)))))
+        return self.act(self.shortcut(features)) + branch
+
+
+class LiamMapEncoder(nn.Module):
+    """Semantic map (C, 60, 60) -> hidden: two 3x3 convs with GELU, 2x2 max-pool, Linear + GELU."""
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(config.map_channels, 16, kernel_size=3, padding=1)
+        self.conv2 = nn.Conv2d(16, 32, kernel_size=3, padding=1)
+        self.pool = nn.MaxPool2d(2)
+        self.proj = nn.Linear(32 * (config.map_size // 2) ** 2, config.hidden_size)
+        self.act = nn.GELU()
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        x = self.pool(self.act(self.conv2(self.act(self.conv1(maps)))))
+        return self.act(self.proj(x.flatten(1)))
+
+
+class LiamImageActionFusion(nn.Module):
+    """The pair fusion `f` of DESIGN 1.6: two frame embeddings as 2 channels of a Conv1d(2, h, 3) + LeakyReLU
+    plus a residual Conv1d(2, h, 1), averaged over the feature axis: (N, D), (N, D) -> (N, h)."""
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__()
+        self.conv = nn.Conv1d(2, config.hidden_size, kernel_size=3, padding=1)
+        self.residual = nn.Conv1d(2, config.hidden_size, kernel_size=1)
+        self.act = nn.LeakyReLU()
+
+    def forward(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        x = torch.stack([first, second], dim=1)
+        return (self.act(self.conv(x)) + self.residual(x)).mean(dim=-1)
+
+
+def sinusoidal_positions(positions: torch.Tensor, dim: int) -> torch.Tensor:
+    """E.T.'s sinusoidal encoding at integer `positions` (..., ) -> (..., dim), scaled by 1/sqrt(dim)."""
+    div_term = torch.exp(
+        torch.arange(0, dim, 2, device=positions.device, dtype=torch.float32) * (-math.log(10000.0) / dim)
+    )
+    angles = positions.to(torch.float32).unsqueeze(-1) * div_term
+    enc = torch.stack([torch.sin(angles), torch.cos(angles)], dim=-1).flatten(-2)
+    return enc / math.sqrt(dim)
+
+
+def liam_attention_mask(
+    query_type: torch.Tensor,
+    query_step: torch.Tensor,
+    query_valid: torch.Tensor,
+    key_type: torch.Tensor,
+    key_step: torch.Tensor,
+    key_valid: torch.Tensor,
+    num_input_actions: int,
+    query_offset: int = 0,
+) -> torch.Tensor:
+    """DESIGN 1.4's attention mask for a whole batch, with tensor operations only.
+
+    Queries (B, Nq) and keys (B, Nk) are described by modality type, step (-1 for language) and validity;
+    queries are the last Nq of the keys (`query_offset` = number of cached keys before them).
+    Returns a bool (B, Nq, Nk) mask, True = may attend:
+    language attends to language; a frame, map or action token of step t attends to all language, frames and
+    maps of steps <= t and action tokens of steps t-k..t-1 (k = num_input_actions, 0 = all). Padding keys are
+    masked; a padding query attends to itself only (its output is never read), so no row is empty.
+    """
+    q_step = query_step.unsqueeze(-1)
+    k_step = key_step.unsqueeze(-2)
+    k_type = key_type.unsqueeze(-2)
+    key_is_language = k_type == TOKEN_LANGUAGE
+    visible_percept = ((k_type == TOKEN_FRAME) | (k_type == TOKEN_MAP)) & (k_step <= q_step)
+    visible_action = (k_type == TOKEN_ACTION) & (k_step <= q_step - 1)
+    if num_input_actions > 0:
+        visible_action = visible_action & (k_step >= q_step - num_input_actions)
+    query_is_language = (query_type == TOKEN_LANGUAGE).unsqueeze(-1)
+    allowed = torch.where(query_is_language, key_is_language, key_is_language | visible_percept | visible_action)
+    allowed = allowed & key_valid.unsqueeze(-2)
+    n_q, n_k = query_type.shape[-1], key_type.shape[-1]
+    query_index = torch.arange(n_q, device=query_type.device) + query_offset
+    self_only = query_index.unsqueeze(-1) == torch.arange(n_k, device=query_type.device)
+    return allowed | (self_only & ~query_valid.unsqueeze(-1))
+
+
+class LiamCache:
+    """Key/value cache of the fusion Transformer, with the token metadata its attention mask needs.
+
+    Updated in place by each forward call that receives it (like transformers' DynamicCache).
+    `pending_action_ids` is the action of the last cached step when it was given through `action_ids`: its
+    token is appended with the next step (the action token of step t - 1 is first attended at step t).
+    """
+
+    def __init__(self, num_layers: int) -> None:
+        self.key_cache: list[torch.Tensor | None] = [None] * num_layers
+        self.value_cache: list[torch.Tensor | None] = [None] * num_layers
+        self.token_type: torch.Tensor | None = None
+        self.token_step: torch.Tensor | None = None
+        self.token_valid: torch.Tensor | None = None
+        self.text_length: torch.Tensor | None = None
+        self.num_steps: int = 0
+        self.pending_action_ids: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return 0 if self.token_type is None else self.token_type.shape[0]
+
+    def get_seq_length(self) -> int:
+        """Number of cached tokens."""
+        return 0 if self.token_type is None else self.token_type.shape[1]
+
+    def __len__(self) -> int:
+        return self.get_seq_length()
+
+
+class LiamAttention(nn.Module):
+    """Multi-head self-attention over the new tokens against cached + new keys/values."""
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__()
+        self.num_heads = config.num_attention_heads
+        self.head_dim = config.hidden_size // config.num_attention_heads
+        self.q_proj = nn.Linear(config.hidden_size, config.hidden_size)
+        self.k_proj = nn.Linear(config.hidden_size, config.hidden_size)
+        self.v_proj = nn.Linear(config.hidden_size, config.hidden_size)
+        self.out_proj = nn.Linear(config.hidden_size, config.hidden_size)
+        self.dropout = config.attention_dropout
+
+    def forward(
+        self,
+        hidden_states: torch.Tensor,
+        attention_mask: torch.Tensor,
+        past_key: torch.Tensor | None = None,
+        past_value: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        batch, length, width = hidden_states.shape
+
+        def heads(x: torch.Tensor) -> torch.Tensor:
+            return x.view(batch, length, self.num_heads, self.head_dim).transpose(1, 2)
+
+        query = heads(self.q_proj(hidden_states))
+        key = heads(self.k_proj(hidden_states))
+        value = heads(self.v_proj(hidden_states))
+        if past_key is not None:
+            key = torch.cat([past_key, key], dim=2)
+            value = torch.cat([past_value, value], dim=2)
+        out = F.scaled_dot_product_attention(
+            query,
+            key,
+            value,
+            attn_mask=attention_mask.unsqueeze(1),
+            dropout_p=self.dropout if self.training else 0.0,
+        )
+        out = out.transpose(1, 2).reshape(batch, length, width)
+        return self.out_proj(out), key, value
+
+
+class LiamEncoderLayer(nn.Module):
+    """Post-norm Transformer encoder layer (as torch's / E.T.'s) that can run on a key/value cache."""
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__()
+        self.self_attn = LiamAttention(config)
+        self.norm1 = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
+        self.fc1 = nn.Linear(config.hidden_size, config.intermediate_size)
+        self.fc2 = nn.Linear(config.intermediate_size, config.hidden_size)
+        self.norm2 = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
+        self.act = ACT2FN[config.hidden_act]
+        self.dropout = nn.Dropout(config.dropout)
+        self.dropout1 = nn.Dropout(config.dropout)
+        self.dropout2 = nn.Dropout(config.dropout)
+
+    def forward(
+        self,
+        hidden_states: torch.Tensor,
+        attention_mask: torch.Tensor,
+        past_key: torch.Tensor | None = None,
+        past_value: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        attn, key, value = self.self_attn(hidden_states, attention_mask, past_key, past_value)
+        hidden_states = self.norm1(hidden_states + self.dropout1(attn))
+        ff = self.fc2(self.dropout(self.act(self.fc1(hidden_states))))
+        hidden_states = self.norm2(hidden_states + self.dropout2(ff))
+        return hidden_states, key, value
+
+
+# =================================================================================================
+# Outputs
+# =================================================================================================
+
+
+@dataclass
+class LiamActionOutput(ModelOutput):
+    """Output of LiamForActionPrediction.
+
+    Args:
+        loss: `CE(actions) + w_o CE(objects) + w_p MSE(progress)` when `labels` are given.
+        action_logits: (B, T, 14) read at the frame tokens.
+        object_logits: (B, T, 82).
+        progress: (B, T) goal progress in [0, 1].
+        loss_action, loss_object, loss_progress: the unweighted parts of `loss`.
+        frame_hidden_states: (B, T, hidden) fusion output at the frame tokens.
+        past_key_values: the updated LiamCache when `use_cache=True`.
+    """
+
+    loss: torch.FloatTensor | None = None
+    action_logits: torch.FloatTensor | None = None
+    object_logits: torch.FloatTensor | None = None
+    progress: torch.FloatTensor | None = None
+    loss_action: torch.FloatTensor | None = None
+    loss_object: torch.FloatTensor | None = None
+    loss_progress: torch.FloatTensor | None = None
+    frame_hidden_states: torch.FloatTensor | None = None
+    past_key_values: LiamCache | None = None
+
+
+@dataclass
+class LiamContrastiveOutput(ModelOutput):
+    """Output of LiamForContrastivePretraining.
+
+    Args:
+        loss: stage 1: `loss_image_action`; stage 2: `(1 - alpha) loss_text_image + alpha loss_image_action`.
+        loss_image_action: mean of the two KL directions over the pairs x unique-actions matrix.
+        loss_text_image: CLIP's symmetric cross-entropy over episodes (stage 2).
+        i2a_accuracy: share of pairs whose most similar column is their action.
+        t2i_accuracy: share of instructions whose most similar frame sequence is their own (stage 2).
+        logits_per_pair: (P, U) cosine similarity / temperature, rows = pairs, columns = unique actions.
+        pair_action_ids: (P,) the action of each pair. unique_action_ids: (U,) the columns.
+        logits_per_text: (B, B) text x episode similarities (stage 2).
+        temperature: the (clamped) image-action temperature used.
+    """
+
+    loss: torch.FloatTensor | None = None
+    loss_image_action: torch.FloatTensor | None = None
+    loss_text_image: torch.FloatTensor | None = None
+    i2a_accuracy: torch.FloatTensor | None = None
+    t2i_accuracy: torch.FloatTensor | None = None
+    logits_per_pair: torch.FloatTensor | None = None
+    pair_action_ids: torch.LongTensor | None = None
+    unique_action_ids: torch.LongTensor | None = None
+    logits_per_text: torch.FloatTensor | None = None
+    temperature: torch.FloatTensor | None = None
+
+
+# =================================================================================================
+# Shared base
+# =================================================================================================
+
+
+def _shape(x: torch.Tensor | None) -> str:
+    return "None" if x is None else str(tuple(x.shape))
+
+
+class LiamPreTrainedModel(PreTrainedModel):
+    """Base class: the open_clip backbone, CLIP feature helpers, weight init and loading plumbing."""
+
+    config_class = LiamConfig
+    base_model_prefix = "liam"
+    main_input_name = "pixel_values"
+    supports_gradient_checkpointing = False
+    _supports_sdpa = True
+    _no_split_modules = ["LiamEncoderLayer"]
+
+    # --- init and loading ----------------------------------------------------------------------
+
+    def _init_weights(self, module: nn.Module) -> None:
+        """LIAM's own modules: normal(0, initializer_range) / LayerNorm (1, 0); open_clip modules keep their own
+        initialisation, except the non-persistent causal mask, rebuilt here (it is not saved)."""
+        std = self.config.initializer_range
+        if getattr(module, "_liam_clip_module", False):
+            mask = getattr(module, "attn_mask", None)
+            if isinstance(mask, torch.Tensor) and "attn_mask" in module._buffers:
+                length = mask.shape[-1]
+                init.copy_(mask, torch.full((length, length), float("-inf"), device=mask.device).triu_(1))
+            return
+        if isinstance(module, (nn.Linear, nn.Conv1d, nn.Conv2d)):
+            if isinstance(module, nn.Linear) and module is getattr(self, "action_decoder", None):
+                return  # tied to the action embedding
+            init.normal_(module.weight, mean=0.0, std=std)
+            if module.bias is not None:
+                init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            init.normal_(module.weight, mean=0.0, std=std)
+        elif isinstance(module, nn.LayerNorm):
+            init.ones_(module.weight)
+            init.zeros_(module.bias)
+        if isinstance(module, LiamForActionPrediction):
+            init.normal_(module.frame_placeholder, mean=0.0, std=std)
+        if isinstance(module, LiamForContrastivePretraining):
+            init.constant_(module.temperature, self.config.temperature_init)
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, **kwargs: Any) -> Any:
+        """`PreTrainedModel.from_pretrained`, then open_clip's non-persistent buffers are rebuilt."""
+        loaded = super().from_pretrained(*args, **kwargs)
+        model = loaded[0] if isinstance(loaded, tuple) else loaded
+        model._after_load()
+        return loaded
+
+    def _after_load(self) -> None:
+        rebuild_open_clip_buffers(self.clip)
+
+    @classmethod
+    def from_open_clip(cls, name: str, pretrained: str | None = None, **config_kwargs: Any) -> LiamPreTrainedModel:
+        """Build from an open_clip model name with random LIAM weights.
+
+        `pretrained`: None (random CLIP weights, nothing downloaded), an open_clip tag (downloaded) or a local
+        checkpoint file (safetensors or a plain tensor checkpoint). Other keyword arguments go to LiamConfig.
+        """
+        clip_model_config = config_kwargs.pop("clip_model_config", None)
+        if clip_model_config is None:
+            clip_model_config = lookup_open_clip_config(name)
+        clip_model_config = copy.deepcopy(clip_model_config)
+        state_dict, source, preprocess = None, None, None
+        if pretrained is not None:
+            source, extra = resolve_open_clip_pretrained(name, pretrained)
+            if "quick_gelu" in extra:
+                clip_model_config["quick_gelu"] = bool(extra.pop("quick_gelu"))
+            preprocess = extra or None
+            state_dict = load_open_clip_state_dict(source)
+        config = LiamConfig(
+            clip_model_name=name,
+            clip_model_config=clip_model_config,
+            clip_pretrained=pretrained,
+            clip_preprocess_cfg=config_kwargs.pop("clip_preprocess_cfg", preprocess),
+            **config_kwargs,
+        )
+        model = cls(config)
+        if state_dict is not None:
+            load_clip_weights(model.clip, state_dict, source=source, name=name)
+        return model
+
+    # --- CLIP features -------------------------------------------------------------------------
+
+    @property
+    def _clip_frozen(self) -> bool:
+        return False
+
+    def _check_ids(self, input_ids: torch.Tensor, name: str, ndim: int) -> None:
+        length = self.config.context_length
+        if input_ids.ndim != ndim or input_ids.shape[-1] != length:
+            expected = "(N, {})".format(length) if ndim == 2 else "(B, L, {})".format(length)
+            raise ValueError(f"{name} must have shape {expected}; got {_shape(input_ids)}")
+
+    def get_text_features(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """Pooled, projected CLIP text features: (N, 77) token ids -> (N, D_clip)."""
+        self._check_ids(input_ids, "input_ids", 2)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
+            return self.clip.encode_text(input_ids)
+
+    def get_text_token_features(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Projected CLIP hidden state of every token: (N, 77) -> ((N, 77, D_clip), valid (N, 77) bool).
+
+        A token is valid up to the last non-zero id of its row (open_clip pads with id 0)."""
+        self._check_ids(input_ids, "input_ids", 2)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
+            features = encode_text_tokens(self.clip, input_ids)
+        positions = torch.arange(input_ids.shape[1], device=input_ids.device)
+        last = torch.where(input_ids != 0, positions, -1).amax(dim=1, keepdim=True)
+        return features, positions <= last
+
+    def get_image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """Pooled, projected CLIP image features: (N, 3, S, S) CLIP-normalised pixels -> (N, D_clip)."""
+        size = self.config.image_size
+        if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != (3, size, size):
+            raise ValueError(f"pixel_values must have shape (N, 3, {size}, {size}); got {_shape(pixel_values)}")
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
+            return _pooled_image(self.clip.encode_image(pixel_values))
+
+    def encode_frames(self, pixel_values: torch.Tensor, step_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """CLIP features of an episode batch: (B, T, 3, S, S) -> (B, T, D_clip); padded steps give zeros
+        (and are not encoded)."""
+        size = self.config.image_size
+        if pixel_values.ndim != 5 or tuple(pixel_values.shape[2:]) != (3, size, size):
+            raise ValueError(f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}")
+        batch, steps = pixel_values.shape[:2]
+        valid = (
+            torch.ones(batch, steps, dtype=torch.bool, device=pixel_values.device)
+            if step_mask is None
+            else step_mask.bool()
+        )
+        out = pixel_values.new_zeros(batch, steps, self.config.clip_embed_dim)
+        if valid.any():
+            features = self.get_image_features(pixel_values[valid])
+            out = out.to(features.dtype)
+            out[valid] = features
+        return out
+
+    def encode_language(
+        self, input_ids: torch.Tensor, granularity: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Language features at the configured granularity, as forward takes them precomputed.
+
+        (B, L, 77) ids (all-zero rows = padding) -> (text_embeds (B, m, D_clip), text_attention_mask (B, m)),
+        real entries first: word / sentence: one pooled embedding per row; token: every token of every row."""
+        self._check_ids(input_ids, "input_ids", 3)
+        granularity = granularity or self.config.language_granularity
+        batch, rows, length = input_ids.shape
+        row_valid = (input_ids != 0).any(dim=-1)
+        dim = self.config.clip_embed_dim
+        if granularity == "token":
+            features = input_ids.new_zeros((batch, rows, length, dim), dtype=torch.float32)
+            token_valid = torch.zeros(batch, rows, length, dtype=torch.bool, device=input_ids.device)
+            if row_valid.any():
+                feats, valid = self.get_text_token_features(input_ids[row_valid])
+                features = features.to(feats.dtype)
+                features[row_valid] = feats
+                token_valid[row_valid] = valid
+            return _compact(features.reshape(batch, rows * length, dim), token_valid.reshape(batch, rows * length))
+        features = input_ids.new_zeros((batch, rows, dim), dtype=torch.float32)
+        if row_valid.any():
+            feats = self.get_text_features(input_ids[row_valid])
+            features = features.to(feats.dtype)
+            features[row_valid] = feats
+        return _compact(features, row_valid)
+
+    def clip_fingerprint(self) -> str:
+        """sha256 over the CLIP weights, the open_clip config and the preprocessing (keys the feature cache)."""
+        digest = hashlib.sha256()
+        meta = {
+            "clip_model_config": self.config.clip_model_config,
+            "image_size": self.config.image_size,
+            "image_mean": self.config.image_mean,
+            "image_std": self.config.image_std,
+            "image_interpolation": self.config.image_interpolation,
+            "image_resize_mode": self.config.image_resize_mode,
+            "context_length": self.config.context_length,
+        }
+        digest.update(json.dumps(meta, sort_keys=True, default=str).encode())
+        for key, tensor in sorted(self.clip.state_dict().items()):
+            tensor = tensor.detach().to("cpu").contiguous()
+            digest.update(f"{key}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+            digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+        return digest.hexdigest()
+
+
+def _compact(features: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Move the valid entries of each row to the front (stable), drop all-padding columns at the end."""
+    order = torch.sort((~mask).to(torch.int8), dim=1, stable=True).indices
+    mask = torch.gather(mask, 1, order)
+    features = torch.gather(features, 1, order.unsqueeze(-1).expand(-1, -1, features.shape[-1]))
+    width = int(mask.sum(dim=1).max().item()) if mask.numel() else 0
+    return features[:, :width], mask[:, :width]
+
+
+# =================================================================================================
+# Action prediction
+# =================================================================================================
+
+
+class LiamForActionPrediction(LiamPreTrainedModel):
+    """LIAM (DESIGN 1.1-1.5): language, frames, previous actions and semantic maps fused by a Transformer
+    encoder; action, object and goal-progress heads read at the frame tokens. Runs on a key/value cache
+    (`use_cache` / `past_key_values`) for step-by-step agents."""
+
+    _tied_weights_keys = {"action_decoder.weight": "action_embeddings.weight"}
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__(config)
+        h, d = config.hidden_size, config.clip_embed_dim
+        if h % 2:
+            raise ValueError(f"hidden_size must be even for the sinusoidal positions; got {h}")
+        self.clip = build_open_clip_model(config.clip_model_config)
+        self.language_adapter = LiamAdapter(d, config)
+        self.frame_adapter = LiamAdapter(d, config)
+        self.frame_placeholder = nn.Parameter(torch.zeros(d))
+        self.action_embeddings = nn.Embedding(config.num_actions, h)
+        self.map_encoder = LiamMapEncoder(config) if config.use_map else None
+        self.token_type_embeddings = nn.Embedding(4, h)
+        self.embed_norm = nn.LayerNorm(h, eps=config.layer_norm_eps)
+        self.embed_dropout = nn.Dropout(config.dropout)
+        self.layers = nn.ModuleList([LiamEncoderLayer(config) for _ in range(config.num_hidden_layers)])
+        self.action_head = nn.Linear(h, h)
+        self.action_decoder = nn.Linear(h, config.num_actions, bias=False)
+        self.object_skip = nn.Linear(d, h)
+        self.object_head = nn.Linear(h, config.num_objects)
+        self.progress_head = nn.Linear(h, 1)
+        self.post_init()
+        self._apply_freeze()
+
+    # --- plumbing --------------------------------------------------------------------------------
+
+    @property
+    def _clip_frozen(self) -> bool:
+        return bool(self.config.freeze_clip)
+
+    def _apply_freeze(self) -> None:
+        if self.config.freeze_clip:
+            self.clip.requires_grad_(False)
+            self.clip.eval()
+
+    def _after_load(self) -> None:
+        super()._after_load()
+        self._apply_freeze()
+
+    def train(self, mode: bool = True) -> LiamForActionPrediction:
+        """As nn.Module.train, but a frozen CLIP stays in eval mode (batch-norm statistics, dropout)."""
+        super().train(mode)
+        if self.config.freeze_clip:
+            self.clip.eval()
+        return self
+
+    def get_input_embeddings(self) -> nn.Module:
+        return self.action_embeddings
+
+    def set_input_embeddings(self, value: nn.Module) -> None:
+        self.action_embeddings = value
+
+    def get_output_embeddings(self) -> nn.Module:
+        return self.action_decoder
+
+    @classmethod
+    def from_pretraining(
+        cls, path_or_model: str | os.PathLike | LiamForContrastivePretraining, **config_kwargs: Any
+    ) -> LiamForActionPrediction:
+        """Initialise from a pre-training model (or its saved folder): its CLIP weights and action embedding;
+        everything else random. Keyword arguments override the configuration (not the CLIP architecture)."""
+        source = path_or_model
+        if not isinstance(source, LiamForContrastivePretraining):
+            source = LiamForContrastivePretraining.from_pretrained(path_or_model)
+        for key in ("clip_model_config", "clip_model_name"):
+            if key in config_kwargs:
+                raise ValueError(f"{key} comes from the pre-training model and cannot be overridden")
+        values = source.config.to_dict()
+        for key in ("architectures", "auto_map", "transformers_version", "model_type", "_name_or_path"):
+            values.pop(key, None)
+        values.update(config_kwargs)
+        config = LiamConfig(**values)
+        emb = source.action_embeddings.weight
+        if tuple(emb.shape) != (config.num_actions, config.hidden_size):
+            raise ValueError(
+                f"the pre-training action embedding has shape {tuple(emb.shape)}; this configuration needs "
+                f"({config.num_actions}, {config.hidden_size}) (num_actions, hidden_size)"
+            )
+        model = cls(config)
+        model.clip.load_state_dict(source.clip.state_dict())
+        with torch.no_grad():
+            model.action_embeddings.weight.copy_(emb)
+        model.tie_weights()
+        model._apply_freeze()
+        return model
+
+    # --- input checks ------------------------------------------------------------------------------
+
+    def _num_steps(self, inputs: dict[str, torch.Tensor | None]) -> tuple[int, int]:
+        """Batch size and number of (new) steps, checking that every step input agrees."""
+        expected_ndim = {
+            "pixel_values": 5,
+            "image_embeds": 3,
+            "action_ids": 2,
+            "previous_action_ids": 2,
+            "maps": 5,
+            "step_mask": 2,
+            "labels": 2,
+            "object_labels": 2,
+        }
+        shapes = {}
+        for name, value in inputs.items():
+            if value is None:
+                continue
+            if value.ndim != expected_ndim[name] or value.ndim < 2:
+                raise ValueError(f"{name} must be {expected_ndim[name]}-D with (B, T) first; got {_shape(value)}")
+            shapes[name] = tuple(value.shape[:2])
+        if not shapes:
+            return -1, -1
+        if len(set(shapes.values())) > 1:
+            detail = ", ".join(f"{k} (B, T) = {v}" for k, v in shapes.items())
+            raise ValueError(f"step inputs disagree on batch size B or number of steps T: {detail}")
+        return next(iter(shapes.values()))
+
+    def _check_step_inputs(
+        self,
+        pixel_values: torch.Tensor | None,
+        image_embeds: torch.Tensor | None,
+        maps: torch.Tensor | None,
+    ) -> None:
+        config = self.config
+        if pixel_values is not None and image_embeds is not None:
+            raise ValueError("pass either pixel_values or image_embeds, not both")
+        if image_embeds is not None and image_embeds.shape[-1] != config.clip_embed_dim:
+            raise ValueError(
+                f"image_embeds must have shape (B, T, {config.clip_embed_dim}); got {_shape(image_embeds)}"
+            )
+        if pixel_values is not None:
+            size = config.image_size
+            if tuple(pixel_values.shape[2:]) != (3, size, size):
+                raise ValueError(f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}")
+        if maps is not None:
+            if not config.use_map:
+                raise ValueError("maps were given but this model has use_map=False")
+            expected = (config.map_channels, config.map_size, config.map_size)
+            if tuple(maps.shape[2:]) != expected:
+                raise ValueError(
+                    f"maps must have shape (B, T, {expected[0]}, {expected[1]}, {expected[2]}) "
+                    f"(map_channels={config.map_channels}); got {_shape(maps)}"
+                )
+
+    # --- forward -------------------------------------------------------------------------------------
+
+    def forward(
+        self,
+        input_ids: torch.LongTensor | None = None,
+        text_embeds: torch.FloatTensor | None = None,
+        text_attention_mask: torch.Tensor | None = None,
+        pixel_values: torch.FloatTensor | None = None,
+        image_embeds: torch.FloatTensor | None = None,
+        action_ids: torch.LongTensor | None = None,
+        maps: torch.FloatTensor | None = None,
+        step_mask: torch.Tensor | None = None,
+        labels: torch.LongTensor | None = None,
+        object_labels: torch.LongTensor | None = None,
+        previous_action_ids: torch.LongTensor | None = None,
+        use_cache: bool | None = None,
+        past_key_values: LiamCache | None = None,
+        return_dict: bool | None = None,
+        **kwargs: Any,
+    ) -> LiamActionOutput | tuple:
+        r"""Predict actions, objects and progress at every step.
+
+        Args:
+            input_ids: (B, L, 77) CLIP token ids, one text unit per row (word / sentence granularity) or chunks of
+                the joined instruction (token granularity); all-zero rows are padding.
+            text_embeds: (B, m, D_clip) precomputed language features (see `encode_language`), with
+                text_attention_mask (B, m), 1 = real.
+            pixel_values: (B, T, 3, S, S) CLIP-normalised frames, or image_embeds (B, T, D_clip).
+            action_ids: (B, T) a_0..a_{T-1} (pad 13); step t attends to the action tokens of a_{t-k}..a_{t-1}.
+                The token of a_{T-1} influences no output at steps <= T-1; with `use_cache` it is kept pending in
+                the cache and appended with the next step.
+            maps: (B, T, C, 60, 60) semantic maps (use_map=True).
+            step_mask: (B, T) 1 = real step (None = all real).
+            labels, object_labels: (B, T) targets, -100 (and pad) ignored.
+            previous_action_ids: cached stepping: (B, T) a_{t-1} for each new step t, instead of action_ids (the
+                entry of step 0 is ignored). Teacher forcing or the agent's own previous prediction.
+            use_cache: return the key/value cache (`past_key_values`) to continue step by step.
+            past_key_values: a LiamCache from an earlier call: the inputs are then the next steps only (no
+                language inputs); outputs equal those of the full forward pass.
+        """
+        config = self.config
+        return_dict = True if return_dict is None else return_dict
+        use_cache = bool(use_cache) or past_key_values is not None
+        cache = past_key_values
+
+        if input_ids is not None and text_embeds is not None:
+            raise ValueError("pass either input_ids or text_embeds, not both")
+        if cache is not None and (input_ids is not None or text_embeds is not None):
+            raise ValueError("past_key_values already holds the language; pass only the new steps")
+        if action_ids is not None and previous_action_ids is not None:
+            raise ValueError("pass either action_ids or previous_action_ids, not both")
+        self._check_step_inputs(pixel_values, image_embeds, maps)
+        batch, steps = self._num_steps(
+            {
+                "pixel_values": pixel_values,
+                "image_embeds": image_embeds,
+                "action_ids": action_ids,
+                "previous_action_ids": previous_action_ids,
+                "maps": maps,
+                "step_mask": step_mask,
+                "labels": labels,
+                "object_labels": object_labels,
+            }
+        )
+
+        # --- language ------------------------------------------------------------------------------
+        device = self.token_type_embeddings.weight.device
+        lang_features = lang_mask = None
+        if cache is None:
+            if input_ids is not None:
+                lang_features, lang_mask = self.encode_language(input_ids)
+            elif text_embeds is not None:
+                if text_embeds.ndim != 3 or text_embeds.shape[-1] != config.clip_embed_dim:
+                    raise ValueError(
+                        f"text_embeds must have shape (B, m, {config.clip_embed_dim}); got {_shape(text_embeds)}"
+                    )
+                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+                    raise ValueError(
+                        f"text_attention_mask must have shape (B, m) = {tuple(text_embeds.shape[:2])} with "
+                        f"text_embeds; got {_shape(text_attention_mask)}"
+                    )
+                lang_features, lang_mask = _compact(text_embeds, text_attention_mask.bool())
+            lang_batch = lang_features.shape[0] if lang_features is not None else -1
+            if batch < 0:
+                if lang_batch < 0:
+                    raise ValueError("no inputs: pass input_ids / text_embeds and the steps of an episode")
+                batch, steps = lang_batch, 0
+            elif lang_batch >= 0 and lang_batch != batch:
+                raise ValueError(
+                    f"language inputs have batch size {lang_batch} but the step inputs have {batch}"
+                )
+            if lang_features is None:
+                lang_features = torch.zeros(batch, 0, config.clip_embed_dim, device=device)
+                lang_mask = torch.zeros(batch, 0, dtype=torch.bool, device=device)
+            text_length = lang_mask.sum(dim=1)
+            t0 = 0
+        else:
+            if batch < 0:
+                raise ValueError("past_key_values was given without any new step inputs")
+            if cache.batch_size != batch:
+                raise ValueError(f"past_key_values holds batch size {cache.batch_size}; the new steps have {batch}")
+            text_length = cache.text_length
+            t0 = cache.num_steps
+
+        if step_mask is None:
+            valid = torch.ones(batch, steps, dtype=torch.bool, device=device)
+        else:
+            valid = step_mask.to(device=device, dtype=torch.bool)
+        if use_cache and not bool(valid.all()):
+            raise ValueError("use_cache needs every step real (step_mask all ones); run padded batches without it")
+        if bool((valid[:, 1:] & ~valid[:, :-1]).any()):
+            raise ValueError("step_mask must mark real steps first, then padding")
+
+        # --- step inputs ---------------------------------------------------------------------------
+        if steps > 0:
+            if config.use_images:
+                if image_embeds is not None:
+                    frame_features = image_embeds.to(device)
+                elif pixel_values is not None:
+                    frame_features = self.encode_frames(pixel_values, valid)
+                else:
+                    raise ValueError(
+                        "pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip) are required (use_images=True)"
+                    )
+            else:
+                frame_features = self.frame_placeholder.expand(batch, steps, -1)
+            if config.use_map and maps is None:
+                raise ValueError(
+                    f"maps (B, T, {config.map_channels}, {config.map_size}, {config.map_size}) are required "
+                    "(use_map=True)"
+                )
+        else:
+            frame_features = torch.zeros(batch, 0, config.clip_embed_dim, device=device)
+
+        # previous action of every new step t (the token of a_{t-1}); its slot is empty at t = 0
+        pad = config.pad_action_id
+        pending = cache.pending_action_ids if cache is not None else None
+        new_pending = None
+        if previous_action_ids is not None:
+            prev_actions = previous_action_ids.to(device)
+        elif action_ids is not None:
+            action_ids = action_ids.to(device)
+            if t0 > 0 and pending is None:
+                raise ValueError(
+                    f"the cache has no action for step {t0 - 1}; pass previous_action_ids for the new steps"
+                )
+            first = pending if pending is not None else torch.full((batch,), pad, dtype=torch.long, device=device)
+            prev_actions = torch.cat([first.unsqueeze(1), action_ids[:, :-1]], dim=1)
+            new_pending = action_ids[:, -1]
+        elif steps == 0:
+            prev_actions = torch.zeros(batch, 0, dtype=torch.long, device=device)
+        elif pending is not None and steps == 1:
+            prev_actions = pending.unsqueeze(1)
+        elif t0 == 0 and steps == 1:
+            prev_actions = torch.full((batch, 1), pad, dtype=torch.long, device=device)
+        else:
+            raise ValueError(
+                f"action_ids (B, T) are required for {steps} step(s) starting at step {t0} "
+                "(or previous_action_ids when stepping on a cache)"
+            )
+
+        step_index = torch.arange(t0, t0 + steps, device=device).expand(batch, steps)
+        if int(text_length.max().item() if batch else 0) + t0 + steps > config.max_position_embeddings:
+            raise ValueError(
+                f"language ({int(text_length.max())} tokens) + {t0 + steps} steps exceed "
+                f"max_position_embeddings={config.max_position_embeddings}"
+            )
+
+        # --- tokens --------------------------------------------------------------------------------
+        parts_emb, parts_type, parts_step, parts_valid, parts_pos = [], [], [], [], []
+
+        def add(embeds: torch.Tensor, kind: int, step: torch.Tensor, ok: torch.Tensor, pos: torch.Tensor) -> None:
+            parts_emb.append(embeds)
+            parts_type.append(torch.full(step.shape, kind, dtype=torch.long, device=device))
+            parts_step.append(step)
+            parts_valid.append(ok)
+            parts_pos.append(pos)
+
+        dtype = self.token_type_embeddings.weight.dtype
+        if cache is None:
+            m = lang_features.shape[1]
+            lang_pos = torch.arange(m, device=device).expand(batch, m)
+            add(
+                self.language_adapter(lang_features.to(device=device, dtype=dtype)),
+                TOKEN_LANGUAGE,
+                torch.full((batch, m), -1, dtype=torch.long, device=device),
+                lang_mask.to(device),
+                lang_pos,
+            )
+        step_pos = text_length.unsqueeze(1) + step_index
+        frame_embeds = self.frame_adapter(frame_features.to(dtype=dtype))
+        add(frame_embeds, TOKEN_FRAME, step_index, valid, step_pos)
+        action_valid = valid & (step_index >= 1)
+        action_embeds = self.action_embeddings(prev_actions.clamp(0, config.num_actions - 1))
+        add(action_embeds, TOKEN_ACTION, step_index - 1, action_valid, step_pos - 1)
+        if config.use_map:
+            if steps > 0:
+                flat = maps.to(device=device, dtype=dtype).flatten(0, 1)
+                map_embeds = self.map_encoder(flat).view(batch, steps, -1)
+            else:
+                map_embeds = frame_embeds.new_zeros(batch, 0, config.hidden_size)
+            add(map_embeds, TOKEN_MAP, step_index, valid, step_pos)
+
+        hidden = torch.cat(parts_emb, dim=1)
+        new_type = torch.cat(parts_type, dim=1)
+        new_step = torch.cat(parts_step, dim=1)
+        new_valid = torch.cat(parts_valid, dim=1)
+        positions = torch.cat(parts_pos, dim=1).clamp(min=0)
+        hidden = hidden + self.token_type_embeddings(new_type) + sinusoidal_positions(positions, hidden.shape[-1]).to(
+            hidden.dtype
+        )
+        hidden = self.embed_dropout(self.embed_norm(hidden))
+
+        past_len = cache.get_seq_length() if cache is not None else 0
+        if cache is not None and past_len:
+            key_type = torch.cat([cache.token_type, new_type], dim=1)
+            key_step = torch.cat([cache.token_step, new_step], dim=1)
+            key_valid = torch.cat([cache.token_valid, new_valid], dim=1)
+        else:
+            key_type, key_step, key_valid = new_type, new_step, new_valid
+        mask = liam_attention_mask(
+            new_type, new_step, new_valid, key_type, key_step, key_valid, config.num_input_actions, past_len
+        )
+
+        new_cache = cache if cache is not None else (LiamCache(len(self.layers)) if use_cache else None)
+        for index, layer in enumerate(self.layers):
+            past_key = cache.key_cache[index] if cache is not None else None
+            past_value = cache.value_cache[index] if cache is not None else None
+            hidden, key, value = layer(hidden, mask, past_key, past_value)
+            if new_cache is not None:
+                new_cache.key_cache[index] = key
+                new_cache.value_cache[index] = value
+        if new_cache is not None:
+            new_cache.token_type, new_cache.token_step, new_cache.token_valid = key_type, key_step, key_valid
+            new_cache.text_length = text_length
+            new_cache.num_steps = t0 + steps
+            new_cache.pending_action_ids = new_pending
+
+        # --- heads at the frame tokens ---------------------------------------------------------------
+        frame_start = lang_features.shape[1] if cache is None else 0
+        frame_hidden = hidden[:, frame_start : frame_start + steps]
+        action_logits = self.action_decoder(self.action_head(frame_hidden))
+        object_logits = self.object_head(frame_hidden + self.object_skip(frame_features.to(dtype=dtype)))
+        progress = torch.sigmoid(self.progress_head(frame_hidden)).squeeze(-1)
+
+        loss = loss_action = loss_object = loss_progress = None
+        if labels is not None:
+            loss_action, loss_object, loss_progress = self._losses(
+                action_logits, object_logits, progress, labels, object_labels, action_ids, valid, cache is None
+            )
+            loss = loss_action
+            if loss_object is not None:
+                loss = loss + config.object_loss_weight * loss_object
+            if loss_progress is not None:
+                loss = loss + config.progress_loss_weight * loss_progress
+
+        output = LiamActionOutput(
+            loss=loss,
+            action_logits=action_logits,
+            object_logits=object_logits,
+            progress=progress,
+            loss_action=loss_action,
+            loss_object=loss_object,
+            loss_progress=loss_progress,
+            frame_hidden_states=frame_hidden,
+            past_key_values=new_cache,
+        )
+        return output if return_dict else output.to_tuple()
+
+    def _losses(
+        self,
+        action_logits: torch.Tensor,
+        object_logits: torch.Tensor,
+        progress: torch.Tensor,
+        labels: torch.Tensor,
+        object_labels: torch.Tensor | None,
+        action_ids: torch.Tensor | None,
+        valid: torch.Tensor,
+        full_episode: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """DESIGN 1.5's loss terms (unweighted); progress only for full episodes (it needs the length)."""
+        config = self.config
+        labels = labels.to(action_logits.device)
+        keep = valid & (labels != -100) & (labels != config.pad_action_id)
+        loss_action = _masked_cross_entropy(action_logits, labels, keep)
+        loss_object = None
+        if object_labels is not None:
+            object_labels = object_labels.to(action_logits.device)
+            keep_obj = valid & (object_labels != -100)
+            if config.object_loss_steps == "interaction":
+                reference = labels
+                interaction = (reference >= INTERACTION_ACTION_IDS[0]) & (reference <= INTERACTION_ACTION_IDS[-1])
+                keep_obj = keep_obj & interaction
+            loss_object = _masked_cross_entropy(object_logits, object_labels, keep_obj)
+        loss_progress = None
+        if full_episode:
+            length = valid.sum(dim=1, keepdim=True).clamp(min=1).to(progress.dtype)
+            target = (torch.arange(progress.shape[1], device=progress.device) + 1).to(progress.dtype) / length
+            weights = valid.to(progress.dtype)
+            loss_progress = ((progress - target) ** 2 * weights).sum() / weights.sum().clamp(min=1)
+        return loss_action, loss_object, loss_progress
+
+
+def _masked_cross_entropy(logits: torch.Tensor, targets: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy over the kept positions (0 with a gradient path when none is kept)."""
+    if not bool(keep.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[keep].float(), targets[keep].long())
+
+
+# =================================================================================================
+# Contrastive pre-training
+# =================================================================================================
+
+
+class LiamForContrastivePretraining(LiamPreTrainedModel):
+    """Contrastive alignment of CLIP with the actions (DESIGN 1.6, 1.7), chosen by `config.pretraining_stage`:
+    "image-action" (pairs of consecutive frames x unique actions, both KL directions) or "triple" (plus
+    CLIP's text-image loss over episodes, weighted (1 - alpha, alpha))."""
+
+    def __init__(self, config: LiamConfig) -> None:
+        super().__init__(config)
+        self.clip = build_open_clip_model(config.clip_model_config)
+        self.fusion = LiamImageActionFusion(config)
+        self.action_embeddings = nn.Embedding(config.num_actions, config.hidden_size)
+        self.temperature = nn.Parameter(torch.tensor(float(config.temperature_init)))
+        self.post_init()
+
+    def clamp_temperature(self) -> None:
+        """Clamp the image-action temperature to [temperature_min, temperature_max]; call after optimizer.step."""
+        with torch.no_grad():
+            self.temperature.clamp_(self.config.temperature_min, self.config.temperature_max)
+
+    def image_action_logits(
+        self, image_features: torch.Tensor, action_ids: torch.Tensor, step_mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Similarities of all consecutive frame pairs with the batch's unique actions.
+
+        (B, T, D) frame features, (B, T) actions -> (logits (P, U), pair targets (P,) as column indices,
+        pair action ids (P,), unique action ids (U,)). A pair (t, t+1) counts when both frames are real and
+        a_t is neither stop nor pad."""
+        config = self.config
+        batch, steps = action_ids.shape
+        valid = (
+            torch.ones(batch, steps, dtype=torch.bool, device=action_ids.device)
+            if step_mask is None
+            else step_mask.bool()
+        )
+        acts = action_ids[:, :-1]
+        pair_valid = (
+            valid[:, :-1]
+            & valid[:, 1:]
+            & (acts != config.stop_action_id)
+            & (acts != config.pad_action_id)
+            & (acts >= 0)
+            & (acts < config.num_actions)
+        )
+        if not bool(pair_valid.any()):
+            raise ValueError("the batch holds no image-action pair (consecutive real frames with a real action)")
+        first = image_features[:, :-1][pair_valid]
+        second = image_features[:, 1:][pair_valid]
+        pair_actions = acts[pair_valid]
+        dtype = self.action_embeddings.weight.dtype
+        fused = self.fusion(first.to(dtype), second.to(dtype))
+        unique, targets = torch.unique(pair_actions, sorted=True, return_inverse=True)
+        columns = self.action_embeddings(unique)
+        temperature = self.temperature.clamp(config.temperature_min, config.temperature_max)
+        logits = F.normalize(fused, dim=-1) @ F.normalize(columns, dim=-1).t() / temperature
+        return logits, targets, pair_actions, unique
+
+    def forward(
+        self,
+        pixel_values: torch.FloatTensor | None = None,
+        image_embeds: torch.FloatTensor | None = None,
+        action_ids: torch.LongTensor | None = None,
+        step_mask: torch.Tensor | None = None,
+        input_ids: torch.LongTensor | None = None,
+        text_embeds: torch.FloatTensor | None = None,
+        text_attention_mask: torch.Tensor | None = None,
+        return_dict: bool | None = None,
+        **kwargs: Any,
+    ) -> LiamContrastiveOutput | tuple:
+        r"""Contrastive losses and matching accuracies.
+
+        Args:
+            pixel_values: (B, T, 3, S, S) episode frames (pairs are consecutive frames), or image_embeds (B, T, D).
+            action_ids: (B, T) a_t between frame t and frame t+1 (pad 13; stop and pad make no pair).
+            step_mask: (B, T) 1 = real step.
+            input_ids: (B, L, 77) instruction rows (triple stage; all-zero rows = padding), or text_embeds
+                (B, m, D) with text_attention_mask (B, m): one pooled embedding per row.
+        """
+        config = self.config
+        return_dict = True if return_dict is None else return_dict
+        if action_ids is None or action_ids.ndim != 2:
+            raise ValueError(f"action_ids (B, T) are required; got {_shape(action_ids)}")
+        if (pixel_values is None) == (image_embeds is None):
+            raise ValueError("pass exactly one of pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip)")
+        frames = pixel_values if pixel_values is not None else image_embeds
+        if tuple(frames.shape[:2]) != tuple(action_ids.shape):
+            name = "pixel_values" if pixel_values is not None else "image_embeds"
+            raise ValueError(
+                f"{name} (B, T) = {tuple(frames.shape[:2])} but action_ids (B, T) = {tuple(action_ids.shape)}"
+            )
+        if step_mask is not None and tuple(step_mask.shape) != tuple(action_ids.shape):
+            raise ValueError(f"step_mask must have shape {tuple(action_ids.shape)}; got {_shape(step_mask)}")
+        valid = (torch.ones_like(action_ids, dtype=torch.bool) if step_mask is None else step_mask.bool())
+        if pixel_values is not None:
+            image_features = self.encode_frames(pixel_values, valid)
+        else:
+            if image_embeds.ndim != 3 or image_embeds.shape[-1] != config.clip_embed_dim:
+                raise ValueError(
+                    f"image_embeds must have shape (B, T, {config.clip_embed_dim}); got {_shape(image_embeds)}"
+                )
+            image_features = image_embeds
+
+        logits, targets, pair_actions, unique = self.image_action_logits(image_features, action_ids, valid)
+        loss_ia = image_action_loss(logits, targets)
+        i2a_accuracy = (logits.argmax(dim=1) == targets).float().mean()
+        temperature = self.temperature.detach().clamp(config.temperature_min, config.temperature_max)
+
+        loss_ti = t2i_accuracy = logits_per_text = None
+        loss = loss_ia
+        if config.pretraining_stage == "triple":
+            if input_ids is not None:
+                text_features, text_mask = self.encode_language(input_ids, granularity="sentence")
+            elif text_embeds is not None:
+                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+                    raise ValueError("text_attention_mask (B, m) is required with text_embeds (B, m, D)")
+                text_features, text_mask = text_embeds, text_attention_mask.bool()
+            else:
+                raise ValueError("the triple stage needs input_ids (B, L, 77) or text_embeds + text_attention_mask")
+            if text_features.shape[0] != action_ids.shape[0]:
+                raise ValueError(
+                    f"language batch size {text_features.shape[0]} != frames batch size {action_ids.shape[0]}"
+                )
+            text_mean = _masked_mean(text_features, text_mask)
+            image_mean = _masked_mean(image_features, valid)
+            scale = self.clip.logit_scale.exp().clamp(max=100.0)
+            logits_per_text = scale * F.normalize(text_mean, dim=-1) @ F.normalize(image_mean, dim=-1).t()
+            loss_ti = text_image_loss(logits_per_text)
+            arange = torch.arange(logits_per_text.shape[0], device=logits_per_text.device)
+            t2i_accuracy = (logits_per_text.argmax(dim=1) == arange).float().mean()
+            loss = (1.0 - config.triple_alpha) * loss_ti + config.triple_alpha * loss_ia
+
+        output = LiamContrastiveOutput(
+            loss=loss,
+            loss_image_action=loss_ia,
+            loss_text_image=loss_ti,
+            i2a_accuracy=i2a_accuracy,
+            t2i_accuracy=t2i_accuracy,
+            logits_per_pair=logits,
+            pair_action_ids=pair_actions,
+            unique_action_ids=unique,
+            logits_per_text=logits_per_text,
+            temperature=temperature,
+        )
+        return output if return_dict else output.to_tuple()
+
+
+def image_action_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean of KL(Q_I2A || softmax_rows(S)) (per pair) and KL(Q_A2I || softmax_cols(S)) (per action).
+
+    Q[i, j] = 1 when pair i has action column j, normalised over rows (I2A) and over columns (A2I)."""
+    q = F.one_hot(targets, num_classes=logits.shape[1]).to(logits.dtype)
+    q_i2a = q / q.sum(dim=1, keepdim=True)
+    q_a2i = q / q.sum(dim=0, keepdim=True)
+    kl_i2a = F.kl_div(F.log_softmax(logits, dim=1), q_i2a, reduction="batchmean")
+    kl_a2i = F.kl_div(F.log_softmax(logits, dim=0).t(), q_a2i.t(), reduction="batchmean")
+    return (kl_i2a + kl_a2i) / 2
+
+
+def text_image_loss(logits_per_text: torch.Tensor) -> torch.Tensor:
+    """CLIP's symmetric cross-entropy: the i-th instruction belongs to the i-th episode."""
+    labels = torch.arange(logits_per_text.shape[0], device=logits_per_text.device)
+    return (F.cross_entropy(logits_per_text, labels) + F.cross_entropy(logits_per_text.t(), labels)) / 2
+
+
+def _masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    weights = mask.to(features.dtype).unsqueeze(-1)
+    return (features * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1)
+
+
+__all__ = [
+    "LiamActionOutput",
+    "LiamCache",
+    "LiamContrastiveOutput",
+    "LiamForActionPrediction",
+    "LiamForContrastivePretraining",
+    "LiamPreTrainedModel",
+    "build_open_clip_model",
+    "image_action_loss",
+    "liam_attention_mask",
+    "text_image_loss",
+]
