@@ -1,0 +1,232 @@
+"""A tiny flat-shaded painter for the synthetic mini-ALFRED (DESIGN 4.5).
+
+Renders the egocentric view of an agent in a box-shaped room full of axis-aligned boxes
+(furniture, objects) with the conventions of AI2-THOR / ALFRED: y is up, rotation 0 faces +z and
+90 faces +x (RotateRight adds 90), a positive horizon looks down, 60 degree field of view, square
+300 x 300 frames, camera 1.55 m above the floor. Only numpy and PIL: faces are projected with numpy,
+clipped against the near plane and filled with PIL, far to near (painter's algorithm), which is
+exact for the non-intersecting convex boxes the generator makes and costs a few milliseconds a frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+CAMERA_HEIGHT = 1.55
+FIELD_OF_VIEW = 60.0
+NEAR = 0.05
+
+Color = tuple[int, int, int]
+
+# Face order: +x, -x, +y, -y, +z, -z. Shading by face normal gives a 3D cue with flat colours.
+FACES = ("+x", "-x", "+y", "-y", "+z", "-z")
+_SHADE = {"+x": 0.78, "-x": 0.72, "+y": 1.0, "-y": 0.5, "+z": 0.88, "-z": 0.84}
+# Corner indices (corner k has bits x=k&1, y=(k>>1)&1, z=(k>>2)&1) of each face.
+_FACE_CORNERS = {
+    "+x": (1, 3, 7, 5),
+    "-x": (0, 4, 6, 2),
+    "+y": (2, 6, 7, 3),
+    "-y": (0, 1, 5, 4),
+    "+z": (4, 5, 7, 6),
+    "-z": (0, 2, 3, 1),
+}
+
+
+@dataclass
+class Box:
+    """An axis-aligned box [x0, x1] x [y0, y1] x [z0, z1] (metres) with a colour and per-face overrides."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    z0: float
+    z1: float
+    color: Color
+    face_colors: dict[str, Color] = field(default_factory=dict)
+    shade: bool = True
+
+    def corners(self) -> np.ndarray:
+        """The 8 corners, (8, 3)."""
+        k = np.arange(8)
+        return np.stack(
+            [
+                np.where(k & 1, self.x1, self.x0),
+                np.where((k >> 1) & 1, self.y1, self.y0),
+                np.where((k >> 2) & 1, self.z1, self.z0),
+            ],
+            axis=1,
+        ).astype(np.float64)
+
+    def center(self) -> tuple[float, float, float]:
+        return ((self.x0 + self.x1) / 2, (self.y0 + self.y1) / 2, (self.z0 + self.z1) / 2)
+
+
+@dataclass
+class Group:
+    """Boxes drawn together in order (a piece of furniture, then what stands on or in it)."""
+
+    key: tuple[float, float]  # (x, z) used to sort groups far to near
+    boxes: list[Box]
+    items: list[Box] = field(default_factory=list)  # small things on / in it, sorted far to near when drawn
+
+
+@dataclass
+class Camera:
+    """Pose of the camera: position of the agent on the floor, rotation (deg), horizon (deg, + = down)."""
+
+    x: float
+    z: float
+    rotation: float
+    horizon: float
+    size: int = 300
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        r = math.radians(self.rotation)
+        h = math.radians(self.horizon)
+        flat = np.array([math.sin(r), 0.0, math.cos(r)])
+        right = np.array([math.cos(r), 0.0, -math.sin(r)])
+        fwd = math.cos(h) * flat + np.array([0.0, -math.sin(h), 0.0])
+        up = math.sin(h) * flat + np.array([0.0, math.cos(h), 0.0])
+        eye = np.array([self.x, CAMERA_HEIGHT, self.z])
+        return eye, right, up, fwd
+
+    @property
+    def focal(self) -> float:
+        return (self.size / 2) / math.tan(math.radians(FIELD_OF_VIEW / 2))
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) -> camera coordinates (N, 3): right, up, forward."""
+        eye, right, up, fwd = self.basis()
+        d = points - eye
+        return np.stack([d @ right, d @ up, d @ fwd], axis=1)
+
+    def project(self, cam: np.ndarray) -> np.ndarray:
+        """Camera coordinates (N, 3) with forward > 0 -> pixel coordinates (N, 2)."""
+        half = self.size / 2
+        u = half + self.focal * cam[:, 0] / cam[:, 2]
+        v = half - self.focal * cam[:, 1] / cam[:, 2]
+        return np.stack([u, v], axis=1)
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-space polygon (n, 3) against forward >= NEAR."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[2] >= NEAR, b[2] >= NEAR
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (NEAR - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+def _shaded(color: Color, factor: float) -> Color:
+    return (int(color[0] * factor), int(color[1] * factor), int(color[2] * factor))
+
+
+def visible_faces(box: Box, eye: np.ndarray) -> list[str]:
+    """Faces of a box that face the eye (back-face culling)."""
+    faces = []
+    if eye[0] > box.x1:
+        faces.append("+x")
+    elif eye[0] < box.x0:
+        faces.append("-x")
+    if eye[1] > box.y1:
+        faces.append("+y")
+    elif eye[1] < box.y0:
+        faces.append("-y")
+    if eye[2] > box.z1:
+        faces.append("+z")
+    elif eye[2] < box.z0:
+        faces.append("-z")
+    return faces
+
+
+class Painter:
+    """Draws polygons given in world coordinates onto one frame."""
+
+    def __init__(self, camera: Camera, background: Color) -> None:
+        self.camera = camera
+        self.eye = camera.basis()[0]
+        self.image = Image.new("RGB", (camera.size, camera.size), background)
+        self.draw = ImageDraw.Draw(self.image)
+
+    def polygon(self, world: np.ndarray, color: Color) -> None:
+        cam = self.camera.to_camera(world)
+        if (cam[:, 2] < NEAR).all():
+            return
+        if (cam[:, 2] < NEAR).any():
+            cam = _clip_near(cam)
+            if len(cam) < 3:
+                return
+        px = self.camera.project(cam)
+        lim = 1e5
+        if (np.abs(px) > lim).any():
+            px = np.clip(px, -lim, lim)
+        s = self.camera.size
+        if (px[:, 0] < 0).all() or (px[:, 0] >= s).all() or (px[:, 1] < 0).all() or (px[:, 1] >= s).all():
+            return
+        self.draw.polygon([(float(u), float(v)) for u, v in px], fill=color)
+
+    def box(self, box: Box) -> None:
+        corners = box.corners()
+        for face in visible_faces(box, self.eye):
+            color = box.face_colors.get(face, box.color)
+            if box.shade:
+                color = _shaded(color, _SHADE[face])
+            self.polygon(corners[list(_FACE_CORNERS[face])], color)
+
+
+def projected_bbox(camera: Camera, box: Box) -> list[int] | None:
+    """Pixel bounding box [x1, y1, x2, y2] of a box in the frame (clipped to it), None when not in view."""
+    cam = camera.to_camera(box.corners())
+    if (cam[:, 2] < NEAR).all():
+        return None
+    cam = cam[cam[:, 2] >= NEAR]
+    px = camera.project(cam)
+    s = camera.size
+    x1, y1 = np.floor(px.min(axis=0))
+    x2, y2 = np.ceil(px.max(axis=0))
+    if x2 < 0 or y2 < 0 or x1 >= s or y1 >= s:
+        return None
+    return [int(max(0, x1)), int(max(0, y1)), int(min(s - 1, x2)), int(min(s - 1, y2))]
+
+
+def render_frame(
+    camera: Camera,
+    floor_tiles: list[tuple[np.ndarray, Color]],
+    walls: list[tuple[np.ndarray, Color]],
+    groups: list[Group],
+    overlay: list[tuple[tuple[int, int, int, int], Color]] = (),
+    background: Color = (205, 205, 212),
+) -> Image.Image:
+    """Render one frame: floor and walls (never overlap from inside a convex room), groups far to near,
+    then 2D overlay rectangles (the held object)."""
+    painter = Painter(camera, background)
+    for poly, color in floor_tiles:
+        painter.polygon(poly, color)
+    for poly, color in walls:
+        painter.polygon(poly, color)
+    ex, ez = camera.x, camera.z
+    order = sorted(groups, key=lambda g: -((g.key[0] - ex) ** 2 + (g.key[1] - ez) ** 2))
+    for group in order:
+        for box in group.boxes:
+            painter.box(box)
+        if group.items:
+            items = sorted(
+                group.items,
+                key=lambda b: -(((b.x0 + b.x1) / 2 - ex) ** 2 + ((b.z0 + b.z1) / 2 - ez) ** 2),
+            )
+            for box in items:
+                painter.box(box)
+    for rect, color in overlay:
+        painter.draw.rectangle(rect, fill=color)
+    return painter.image
