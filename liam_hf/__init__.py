@@ -1,1 +1,35 @@
-"""liam-hf: LIAM for ALFRED as a Hugging Face model package."""
+"""liam-hf: LIAM for ALFRED as a Hugging Face model package.
+
+Importing `liam_hf` registers LIAM with `AutoConfig`, `AutoModel`, `AutoModelForPreTraining` and
+`AutoProcessor` (DESIGN 3).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from liam_hf.modeling.configuration_liam import LiamConfig
+from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+from liam_hf.processing.processing_liam import LiamProcessor
+
+from liam_hf.hub import register_auto_classes as _register_auto_classes
+
+_register_auto_classes()
+
+__all__ = [
+    "LiamAgent",
+    "LiamConfig",
+    "LiamForActionPrediction",
+    "LiamForContrastivePretraining",
+    "LiamProcessor",
+]
+__version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    # LiamAgent is imported on first use, so `import liam_hf` stays light and never fails on it.
+    if name == "LiamAgent":
+        from liam_hf.agent import LiamAgent
+
+        return LiamAgent
+    raise AttributeError(f"module 'liam_hf' has no attribute {name!r}")

@@ -310,6 +310,15 @@ class LiamProcessor(ProcessorMixin):
             map_channels=getattr(config, "map_channels", None) if getattr(config, "use_map", True) else None,
         )
 
+    def save_pretrained(self, save_directory: Any, push_to_hub: bool = False, **kwargs: Any) -> Any:
+        """Save tokenizer and settings; the tokenizer is saved without the truncation state of the last
+        call, so saving is deterministic."""
+        backend = getattr(self.tokenizer, "backend_tokenizer", None)
+        if backend is not None:
+            backend.no_truncation()
+            backend.no_padding()
+        return super().save_pretrained(save_directory, push_to_hub=push_to_hub, **kwargs)
+
     # -- language -------------------------------------------------------------------------------
 
     def _granularity(self, granularity: str | None) -> str:
