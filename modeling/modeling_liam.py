@@ -462,6 +462,16 @@ def _shape(x: torch.Tensor | None) -> str:
     return "None" if x is None else str(tuple(x.shape))
 
 
+#: Keys a processor batch or a training loop may pass that the models do not use.
+_IGNORED_INPUTS = frozenset({"lengths", "output_attentions", "output_hidden_states", "num_items_in_batch"})
+
+
+def _check_extra_kwargs(kwargs: dict[str, Any]) -> None:
+    unknown = sorted(set(kwargs) - _IGNORED_INPUTS)
+    if unknown:
+        raise TypeError(f"unexpected model inputs {unknown}")
+
+
 class LiamPreTrainedModel(PreTrainedModel):
     """Base class: the open_clip backbone, CLIP feature helpers, weight init and loading plumbing."""
 
@@ -598,16 +608,27 @@ class LiamPreTrainedModel(PreTrainedModel):
         return out
 
     def encode_language(
-        self, input_ids: torch.Tensor, granularity: str | None = None
+        self,
+        input_ids: torch.Tensor,
+        text_attention_mask: torch.Tensor | None = None,
+        granularity: str | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Language features at the configured granularity, as forward takes them precomputed.
 
-        (B, L, 77) ids (all-zero rows = padding) -> (text_embeds (B, m, D_clip), text_attention_mask (B, m)),
-        real entries first: word / sentence: one pooled embedding per row; token: every token of every row."""
+        (B, L, 77) ids (all-zero rows, or rows where the optional (B, L) `text_attention_mask` is 0, are
+        padding) -> (text_embeds (B, m, D_clip), text_attention_mask (B, m)), real entries first:
+        word / sentence: one pooled embedding per row; token: every token of every row."""
         self._check_ids(input_ids, "input_ids", 3)
         granularity = granularity or self.config.language_granularity
         batch, rows, length = input_ids.shape
         row_valid = (input_ids != 0).any(dim=-1)
+        if text_attention_mask is not None:
+            if tuple(text_attention_mask.shape) != (batch, rows):
+                raise ValueError(
+                    f"text_attention_mask must have shape (B, L) = {(batch, rows)} with input_ids; "
+                    f"got {_shape(text_attention_mask)}"
+                )
+            row_valid = row_valid & text_attention_mask.to(row_valid.device).bool()
         dim = self.config.clip_embed_dim
         if granularity == "token":
             features = input_ids.new_zeros((batch, rows, length, dim), dtype=torch.float32)
@@ -788,6 +809,8 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         config = self.config
         if pixel_values is not None and image_embeds is not None:
             raise ValueError("pass either pixel_values or image_embeds, not both")
+        if not config.use_images and (pixel_values is not None or image_embeds is not None):
+            raise ValueError("this model has use_images=False (one learned frame vector); do not pass frames")
         if image_embeds is not None and image_embeds.shape[-1] != config.clip_embed_dim:
             raise ValueError(
                 f"image_embeds must have shape (B, T, {config.clip_embed_dim}); got {_shape(image_embeds)}"
@@ -846,6 +869,7 @@ class LiamForActionPrediction(LiamPreTrainedModel):
             past_key_values: a LiamCache from an earlier call: the inputs are then the next steps only (no
                 language inputs); outputs equal those of the full forward pass.
         """
+        _check_extra_kwargs(kwargs)
         config = self.config
         return_dict = True if return_dict is None else return_dict
         use_cache = bool(use_cache) or past_key_values is not None
@@ -876,7 +900,7 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         lang_features = lang_mask = None
         if cache is None:
             if input_ids is not None:
-                lang_features, lang_mask = self.encode_language(input_ids)
+                lang_features, lang_mask = self.encode_language(input_ids, text_attention_mask)
             elif text_embeds is not None:
                 if text_embeds.ndim != 3 or text_embeds.shape[-1] != config.clip_embed_dim:
                     raise ValueError(
@@ -1197,6 +1221,7 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
             input_ids: (B, L, 77) instruction rows (triple stage; all-zero rows = padding), or text_embeds
                 (B, m, D) with text_attention_mask (B, m): one pooled embedding per row.
         """
+        _check_extra_kwargs(kwargs)
         config = self.config
         return_dict = True if return_dict is None else return_dict
         if action_ids is None or action_ids.ndim != 2:
@@ -1230,7 +1255,9 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         loss = loss_ia
         if config.pretraining_stage == "triple":
             if input_ids is not None:
-                text_features, text_mask = self.encode_language(input_ids, granularity="sentence")
+                text_features, text_mask = self.encode_language(
+                    input_ids, text_attention_mask, granularity="sentence"
+                )
             elif text_embeds is not None:
                 if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
                     raise ValueError("text_attention_mask (B, m) is required with text_embeds (B, m, D)")
