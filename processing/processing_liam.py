@@ -450,9 +450,10 @@ class LiamProcessor(ProcessorMixin):
 
     def preprocess_images(self, frames: Sequence[Any], where: str = "frames") -> torch.Tensor:
         """CLIP-preprocess frames (PIL or HxWx3 uint8): FloatTensor (N, 3, S, S), as open_clip's preprocess."""
-        if isinstance(frames, (Image.Image, np.ndarray, torch.Tensor)) and not isinstance(frames, Sequence):
-            if not (isinstance(frames, (np.ndarray, torch.Tensor)) and frames.ndim == 4):
-                raise TypeError(f"{where} must be a list of frames, got a single {_describe(frames)}")
+        if isinstance(frames, Image.Image) or (
+            isinstance(frames, (np.ndarray, torch.Tensor)) and frames.ndim != 4
+        ):
+            raise TypeError(f"{where} must be a list of frames (or a (N, H, W, 3) uint8 array), got {_describe(frames)}")
         transform = self.image_transform
         tensors = [transform(self._to_pil(f, f"{where}[{i}]")) for i, f in enumerate(frames)]
         if not tensors:
@@ -574,6 +575,8 @@ class LiamProcessor(ProcessorMixin):
         for name, value in given.items():
             self._check_batch_list(value, name, batch_size)
             batch_size = len(value) if batch_size is None else batch_size
+        if not batch_size:
+            raise ValueError(f"the batch is empty: {', '.join(given)} hold no episodes")
         data: dict[str, np.ndarray] = {}
         if instructions is not None:
             data.update(self._batch_text(instructions, self._granularity(language_granularity)))
@@ -600,9 +603,11 @@ class LiamProcessor(ProcessorMixin):
             episode: dict[str, Any] = {}
             if "frames" in step_inputs:
                 ep_frames = step_inputs["frames"][i]
-                if isinstance(ep_frames, (Image.Image, np.ndarray, torch.Tensor)):
+                is_stack = isinstance(ep_frames, (np.ndarray, torch.Tensor)) and ep_frames.ndim == 4
+                if isinstance(ep_frames, (Image.Image, np.ndarray, torch.Tensor)) and not is_stack:
                     raise TypeError(
-                        f"frames[{i}] must be the list of frames of episode {i}, got a single {_describe(ep_frames)}"
+                        f"frames[{i}] must be the list of frames of episode {i} (or a (T, H, W, 3) uint8 array), "
+                        f"got a single {_describe(ep_frames)}"
                     )
                 episode["frames"] = self.preprocess_images(list(ep_frames), where=f"frames[{i}]").numpy()
             if "actions" in step_inputs:

@@ -140,6 +140,34 @@ def test_pretraining_model_round_trips(tmp_path, tiny_processor):
     assert all(torch.equal(state[k], loaded_state[k]) for k in state)
 
 
+@pytest.mark.parametrize("granularity", ["word", "sentence", "token"])
+def test_processor_output_runs_through_the_model_at_each_granularity(granularity):
+    torch.manual_seed(0)
+    model = LiamForActionPrediction(tiny_config(language_granularity=granularity)).eval()
+    processor = LiamProcessor.from_config(model.config)
+    assert processor.language_granularity == granularity
+    with torch.no_grad():
+        out = model(**processor(**tiny_episodes()))
+    assert out.action_logits.shape == (2, 3, 14) and out.object_logits.shape == (2, 3, 82)
+    assert out.loss is not None and torch.isfinite(out.loss)
+
+
+def test_plain_save_pretrained_also_writes_remote_code(tmp_path, tiny_processor):
+    """Registration on import makes the transformers save_pretrained itself write auto_map and the code."""
+    from transformers import AutoProcessor
+
+    model = LiamForActionPrediction(tiny_config())  # fresh: its config has no auto_map yet
+    assert getattr(model.config, "auto_map", None) is None
+    model.save_pretrained(tmp_path / "m")
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert config["auto_map"]["AutoConfig"] == "configuration_liam.LiamConfig"
+    assert config["auto_map"]["AutoModel"] == "modeling_liam.LiamForActionPrediction"
+    assert {"configuration_liam.py", "modeling_liam.py", "model.safetensors"} <= set(os.listdir(tmp_path / "m"))
+    tiny_processor.save_pretrained(tmp_path / "p")  # a processor-only folder
+    assert (tmp_path / "p" / "processing_liam.py").exists()
+    assert type(AutoProcessor.from_pretrained(tmp_path / "p")) is LiamProcessor
+
+
 # --- model card ---------------------------------------------------------------------------------
 
 

@@ -202,6 +202,15 @@ def test_bad_frames_are_rejected_with_the_place(processor):
         processor(frames=[[_frame(300, 300, 0)], [np.zeros((3, 300, 300), np.float32)]])
     with pytest.raises(TypeError, match=r"frames\[0\] must be the list of frames of episode 0"):
         processor(frames=[_frame(300, 300, 0)])
+    with pytest.raises(ValueError, match="the batch is empty"):
+        processor(instructions=[])
+
+
+def test_an_episode_may_be_a_stack_of_frames(processor):
+    stack = np.stack([_frame(300, 300, i) for i in range(3)])
+    a = processor(frames=[stack])["pixel_values"]
+    b = processor(frames=[list(stack)])["pixel_values"]
+    assert a.shape == (1, 3, 3, 224, 224) and torch.equal(a, b)
 
 
 # --- actions, objects, maps -------------------------------------------------------------------

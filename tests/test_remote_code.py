@@ -12,7 +12,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 from liam_hf import hub
@@ -86,7 +85,6 @@ def _cache_snapshot(folder: Path, hf_home: Path, repo_id: str, sha: str = "a" * 
     (repo_dir / "refs" / "main").write_text(sha)
 
 
-@pytest.mark.slow
 def test_remote_code_loads_without_liam_hf(tmp_path):
     torch.manual_seed(0)
     model = LiamForActionPrediction(tiny_config()).eval()
