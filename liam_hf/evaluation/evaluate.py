@@ -214,7 +214,7 @@ def predict(cfg: PredictConfig) -> dict[str, list[str]]:
     last one after that), and the semantic map of step t is dead-reckoned from the predicted actions.
     """
     from liam_hf.agent import LiamAgent
-    from liam_hf.data import semantic_maps
+    from liam_hf.data.maps import semantic_maps
     from liam_hf.processing.processing_liam import STOP_ACTION
     from liam_hf.training.collators import decode_frame, instruction_of
 

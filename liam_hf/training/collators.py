@@ -67,7 +67,7 @@ class EpisodeCollator:
 
     def maps_of(self, row: dict[str, Any], n: int) -> np.ndarray:
         """Semantic maps of the first `n` steps (DESIGN 4.2)."""
-        from liam_hf.data import semantic_maps
+        from liam_hf.data.maps import semantic_maps
 
         return np.asarray(semantic_maps(row, object_classes=self.map_object_classes)[:n], dtype=np.float32)
 

@@ -86,6 +86,13 @@ def build_model(cfg: TrainConfig) -> tuple[torch.nn.Module, Any]:
     kwargs = dict(cfg.model)
     name = kwargs.pop("clip_model_name", "ViT-B-32")
     pretrained = kwargs.pop("clip_pretrained", None)
+    if cfg.init_from:
+        # the backbone comes from the model we start from; a different one asked for here is an error
+        saved = read_model_folder(cfg.init_from)
+        clip_cfg = kwargs.pop("clip_model_config", None)
+        if clip_cfg is not None and clip_cfg != saved.get("clip_model_config"):
+            raise CheckpointError(f"init_from={cfg.init_from} has another CLIP architecture than "
+                                  "model.clip_model_config; drop clip_model_config or start from scratch")
     if cfg.stage in ("image-action", "triple"):
         kwargs["pretraining_stage"] = cfg.stage
         if cfg.init_from:
@@ -116,7 +123,7 @@ def load_rows(source: str | None, split: str, *, annotations: str = "all", strea
     """`load_alfred` rows with frames left undecoded (decoded per batch), capped at `max_episodes`."""
     import datasets
 
-    from liam_hf.data import load_alfred
+    from liam_hf.data.alfred import load_alfred
 
     if not source:
         raise ConfigError("data_source is not set (an ALFRED json_2.1.0 folder, Parquet folder or Hub id)")

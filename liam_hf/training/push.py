@@ -1,0 +1,52 @@
+"""`liam push`: a saved model + processor + model card (with the results table) to a Hub repo."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from liam_hf.training.config import ConfigError, PushConfig
+
+
+def card_results(results: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """{split: {metric: percent}} for the card's metadata (model rows only; baselines go in the table)."""
+    out: dict[str, dict[str, float]] = {}
+    for split, r in results.items():
+        if not isinstance(r, dict):
+            continue
+        metrics = {k: 100.0 * float(r[k]) for k in ("accuracy", "macro_f1") if k in r}
+        for k, v in (r.get("matching") or {}).items():
+            if k.endswith("_accuracy"):
+                metrics[k] = 100.0 * float(v)
+        if metrics:
+            out[split] = metrics
+    return out
+
+
+def push(cfg: PushConfig) -> Any:
+    """Upload (or with dry_run, write to cfg.dry_run_dir) the folder for `cfg.model_path`."""
+    from liam_hf.evaluation.evaluate import load_model
+    from liam_hf.evaluation.report import results_table
+    from liam_hf.hub import push_to_hub
+
+    if not cfg.model_path:
+        raise ConfigError("model_path is not set")
+    if not cfg.repo_id:
+        raise ConfigError("repo_id is not set (e.g. --repo_id user/liam-vit-b-32)")
+    _, model, processor, _ = load_model(cfg.model_path)
+    results = None
+    description = None
+    if cfg.results:
+        path = Path(cfg.results)
+        if not path.is_file():
+            raise ConfigError(f"results file not found: {path}")
+        raw = json.loads(path.read_text(encoding="utf-8"))
+        results = card_results(raw)
+        description = ("LIAM (language-image-action-map Transformer for ALFRED), trained with liam-hf.\n\n"
+                       "## Results\n\n" + results_table(raw))
+    out = push_to_hub(model, processor, cfg.repo_id, results,
+                      dry_run_dir=cfg.dry_run_dir if cfg.dry_run else None,
+                      commit_message=cfg.commit_message, private=cfg.private, description=description)
+    print(f"wrote {out}" if cfg.dry_run else f"pushed to {cfg.repo_id}: {out}")
+    return out

@@ -1,0 +1,117 @@
+"""Metrics, action-history baselines and the results report on hand-made cases (DESIGN 5.3)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from liam_hf.evaluation.baselines import HistoryBaseline
+from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
+from liam_hf.evaluation.report import results_table, write_results
+from liam_hf.processing.processing_liam import ACTION_TO_ID
+
+MOVE, LEFT, RIGHT, PICK, STOP = (ACTION_TO_ID[a] for a in
+                                 ("MoveAhead_25", "RotateLeft_90", "RotateRight_90", "PickupObject", "<<stop>>"))
+
+
+def test_accuracy_and_macro_f1_by_hand():
+    # truth: M M L S ; pred: M L L S
+    m = action_metrics([MOVE, MOVE, LEFT, STOP], [MOVE, LEFT, LEFT, STOP])
+    assert m["accuracy"] == pytest.approx(0.75)
+    # MoveAhead: P=1, R=1/2, F1=2/3 ; RotateLeft: P=1/2, R=1, F1=2/3 ; stop: 1
+    assert m["per_class"]["MoveAhead_25"]["f1"] == pytest.approx(2 / 3)
+    assert m["per_class"]["RotateLeft_90"]["precision"] == pytest.approx(0.5)
+    assert m["per_class"]["RotateLeft_90"]["recall"] == pytest.approx(1.0)
+    assert m["macro_f1"] == pytest.approx((2 / 3 + 2 / 3 + 1) / 3)
+    assert m["classes_averaged"] == 3  # classes absent from truth and predictions are left out
+
+
+def test_class_only_predicted_counts_with_f1_zero():
+    m = action_metrics([MOVE, MOVE], [MOVE, PICK])
+    assert set(m["per_class"]) == {"MoveAhead_25", "PickupObject"}
+    assert m["per_class"]["PickupObject"]["f1"] == 0.0
+    assert m["macro_f1"] == pytest.approx((2 / 3 + 0) / 2)
+
+
+def test_pad_and_unknown_ids_are_refused():
+    with pytest.raises(ValueError, match="pad"):
+        action_metrics([MOVE, 13], [MOVE, MOVE])
+    with pytest.raises(ValueError, match="differ in length"):
+        confusion_matrix([MOVE], [MOVE, MOVE])
+    with pytest.raises(ValueError, match="no steps"):
+        action_metrics([], [])
+
+
+def test_confusion_matrix_png(tmp_path):
+    cm = confusion_matrix([MOVE, LEFT, STOP], [MOVE, MOVE, STOP])
+    assert cm.shape == (13, 13) and cm[LEFT, MOVE] == 1 and cm.sum() == 3
+    path = save_confusion_matrix(cm, tmp_path / "cm.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bigram_baseline_predicts_most_frequent_follower():
+    train = [["MoveAhead_25", "MoveAhead_25", "RotateLeft_90", "<<stop>>"],
+             ["MoveAhead_25", "MoveAhead_25", "MoveAhead_25", "<<stop>>"]]
+    b = HistoryBaseline(1).fit(train)
+    assert b.name == "previous_action"
+    # after start: Move (2 of 2); after Move: Move 3, Left 1, stop 1 -> Move; after Left: stop
+    assert b.predict_next([]) == MOVE
+    assert b.predict_next([MOVE]) == MOVE
+    assert b.predict_next([MOVE, LEFT]) == STOP
+    # unseen previous action (PickupObject) backs off to the overall most frequent action (MoveAhead)
+    assert b.predict_next([PICK]) == MOVE
+    assert b.predict(["MoveAhead", "RotateLeft", "<<stop>>"]) == [MOVE, MOVE, STOP]  # api names accepted
+
+
+def test_kgram_backs_off_to_shorter_histories():
+    train = [[LEFT, MOVE, PICK, STOP], [RIGHT, MOVE, STOP]]
+    b3 = HistoryBaseline(3).fit(train)
+    assert b3.name == "last_3_actions"
+    assert b3.predict_next([LEFT, MOVE]) == PICK  # full history seen
+    assert b3.predict_next([RIGHT, MOVE]) == STOP
+    # history (start, PICK, MOVE) never seen; (PICK, MOVE) never; (MOVE,) seen -> PICK/STOP tie -> smaller id
+    assert b3.predict_next([PICK, MOVE]) == min(PICK, STOP)
+    bigram = HistoryBaseline(1).fit(train)
+    assert bigram.predict_next([LEFT, MOVE]) == min(PICK, STOP)  # bigram cannot tell the two apart
+
+
+def test_baseline_errors():
+    with pytest.raises(ValueError, match="order"):
+        HistoryBaseline(0)
+    with pytest.raises(ValueError, match="no actions"):
+        HistoryBaseline(1).fit([[]])
+    with pytest.raises(RuntimeError, match="fit"):
+        HistoryBaseline(1).predict_next([])
+    with pytest.raises(ValueError, match="unknown action"):
+        HistoryBaseline(1).fit([["Teleport"]])
+
+
+def test_results_json_and_table(tmp_path):
+    m = action_metrics([MOVE, LEFT, STOP], [MOVE, LEFT, MOVE])
+    m["baselines"] = {"previous_action": {"accuracy": 0.5, "macro_f1": 0.25}}
+    results = {"valid_seen": m, "valid_unseen": dict(m)}
+    json_path, md_path = write_results(results, tmp_path)
+    back = json.loads(json_path.read_text())
+    assert set(back["valid_seen"]) >= {"accuracy", "macro_f1", "per_class", "baselines"}
+    table = md_path.read_text()
+    assert "| LIAM | 66.67 |" in table and "| previous_action | 50.00 | 25.00 |" in table
+    assert "valid_unseen acc" in table and "macro-F1" in table
+    assert "| valid_seen | 12.50 | - |" in results_table({"valid_seen": {"matching": {"i2a_accuracy": 0.125}}})
+
+
+def test_metrics_match_numpy_reference():
+    rng = np.random.default_rng(0)
+    t = rng.integers(0, 13, 500)
+    p = np.where(rng.random(500) < 0.6, t, rng.integers(0, 13, 500))
+    m = action_metrics(t, p)
+    assert m["accuracy"] == pytest.approx(float((t == p).mean()))
+    f1s = []
+    for c in range(13):
+        tp = np.sum((t == c) & (p == c))
+        prec = tp / max(np.sum(p == c), 1)
+        rec = tp / max(np.sum(t == c), 1)
+        if np.sum(t == c) or np.sum(p == c):
+            f1s.append(0 if prec + rec == 0 else 2 * prec * rec / (prec + rec))
+    assert m["macro_f1"] == pytest.approx(float(np.mean(f1s)))
