@@ -1,0 +1,268 @@
+"""Frozen-CLIP feature cache (DESIGN 4.4): text and frame embeddings of a dataset, keyed by the backbone.
+
+``build_feature_cache`` runs any ``encoder`` that has ``get_text_features(input_ids (N, 77)) -> (N, D)``,
+``get_image_features(pixel_values (N, 3, S, S)) -> (N, D)`` and ``clip_fingerprint() -> str`` (a
+``LiamForActionPrediction`` is one; for ``"token"`` granularity also ``get_text_token_features(input_ids)
+-> ((N, 77, D), valid (N, 77))``) over the rows of an ALFRED dataset, tokenising and preprocessing with the
+processor (``tokenize_instruction``, ``preprocess_images``), and saves a ``datasets`` dataset with
+``save_to_disk`` into a temporary folder renamed into place. Its ``feature_cache.json`` records the
+encoder's fingerprint (weights + preprocessing), the granularity and the processor's settings;
+``load_feature_cache`` refuses a cache whose fingerprint is not the expected one, naming both.
+
+This module never imports model code: the encoder is duck-typed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import datasets
+import numpy as np
+
+INFO_FILE = "feature_cache.json"
+FORMAT_VERSION = 1
+GRANULARITIES = ("word", "sentence", "token")
+
+
+class FeatureCacheMismatchError(ValueError):
+    """A feature cache made by another backbone (or granularity) than the one asked for."""
+
+
+def cache_features(dim: int) -> datasets.Features:
+    """Columns of a cache: the row key and (m, D) text / (T, D) frame embeddings, float32."""
+    return datasets.Features(
+        {
+            "task_id": datasets.Value("string"),
+            "trial": datasets.Value("string"),
+            "split": datasets.Value("string"),
+            "annotation_index": datasets.Value("int32"),
+            "text_embeds": datasets.Array2D(shape=(None, dim), dtype="float32"),
+            "image_embeds": datasets.Array2D(shape=(None, dim), dtype="float32"),
+        }
+    )
+
+
+def processor_settings(processor: Any) -> dict[str, Any]:
+    """The preprocessing settings of a processor that change the features (recorded in the cache)."""
+    keys = ("image_size", "image_mean", "image_std", "interpolation", "resize_mode", "fill_color", "context_length",
+            "clip_model_name")
+    return {k: getattr(processor, k) for k in keys if hasattr(processor, k)}
+
+
+def _instruction(row: Mapping[str, Any]) -> list[str]:
+    return [row["goal"], *row["instructions"]]
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().to("cpu").float().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+class _Encoder:
+    """Runs the duck-typed encoder in no-grad mode (optionally under CPU/GPU autocast), in batches."""
+
+    def __init__(self, encoder: Any, processor: Any, granularity: str, batch_size: int, device: Any,
+                 autocast_dtype: Any) -> None:
+        self.encoder, self.processor, self.granularity = encoder, processor, granularity
+        self.batch_size, self.device, self.autocast_dtype = batch_size, device, autocast_dtype
+        if granularity == "token" and not hasattr(encoder, "get_text_token_features"):
+            raise TypeError("granularity 'token' needs encoder.get_text_token_features(input_ids)")
+
+    def _run(self, fn: Any, x: Any) -> Any:
+        import torch
+
+        if self.device is not None:
+            x = x.to(self.device)
+        with torch.no_grad():
+            if self.autocast_dtype is not None:
+                device_type = "cuda" if x.device.type == "cuda" else "cpu"
+                with torch.autocast(device_type, dtype=self.autocast_dtype):
+                    return fn(x)
+            return fn(x)
+
+    def text(self, row: Mapping[str, Any]) -> np.ndarray:
+        ids = self.processor.tokenize_instruction(_instruction(row), self.granularity)
+        outs = []
+        for i in range(0, ids.shape[0], self.batch_size):
+            chunk = ids[i : i + self.batch_size]
+            if self.granularity == "token":
+                feats, valid = self._run(self.encoder.get_text_token_features, chunk)
+                feats, valid = _to_numpy(feats), np.asarray(valid.detach().cpu() if hasattr(valid, "detach") else valid)
+                outs.append(feats[valid.astype(bool)])
+            else:
+                outs.append(_to_numpy(self._run(self.encoder.get_text_features, chunk)))
+        return np.concatenate(outs, 0)
+
+    def images(self, frames: list[Any]) -> np.ndarray | None:
+        if not frames:
+            return None
+        outs = []
+        for i in range(0, len(frames), self.batch_size):
+            pixels = self.processor.preprocess_images(frames[i : i + self.batch_size])
+            outs.append(_to_numpy(self._run(self.encoder.get_image_features, pixels)))
+        return np.concatenate(outs, 0)
+
+
+def _cache_rows(rows: Iterable[Mapping[str, Any]], enc: _Encoder, dim_box: list[int],
+                counts: dict[str, int]) -> Iterator[dict[str, Any]]:
+    last_key, last_images = None, None
+    for row in rows:
+        text = enc.text(row)
+        dim_box[0] = text.shape[1]
+        key = (row.get("split"), row.get("trial") or row["task_id"])
+        if key != last_key:  # the annotations of a trial share its frames: encode them once
+            last_key, last_images = key, enc.images(list(row.get("frames") or []))
+        images = last_images if last_images is not None else np.zeros((0, text.shape[1]), np.float32)
+        counts["rows"] += 1
+        counts["frames"] += len(images)
+        yield {
+            "task_id": row["task_id"],
+            "trial": row.get("trial") or row["task_id"],
+            "split": row.get("split") or "",
+            "annotation_index": int(row["annotation_index"]),
+            "text_embeds": text,
+            "image_embeds": images,
+        }
+
+
+def _probe_dim(encoder: Any, processor: Any, granularity: str) -> int:
+    enc = _Encoder(encoder, processor, granularity, 1, None, None)
+    return int(enc.text({"goal": "probe", "instructions": []}).shape[1])
+
+
+def build_feature_cache(
+    dataset: Iterable[Mapping[str, Any]],
+    encoder: Any,
+    processor: Any,
+    out_dir: str | os.PathLike,
+    *,
+    granularity: str | None = None,
+    batch_size: int = 64,
+    device: Any = None,
+    autocast_dtype: Any = None,
+    overwrite: bool = False,
+) -> Path:
+    """Encode every row's instruction (at ``granularity``) and frames; save to ``out_dir`` atomically.
+
+    ``dataset``: rows of ``load_alfred`` (a Dataset or an IterableDataset). ``granularity`` defaults to the
+    processor's ``language_granularity``. ``autocast_dtype`` (e.g. torch.bfloat16) speeds up CPU encoding;
+    features are stored as float32. Returns the cache folder.
+    """
+    granularity = granularity or getattr(processor, "language_granularity", "word")
+    if granularity not in GRANULARITIES:
+        raise ValueError(f"granularity must be one of {GRANULARITIES}, got {granularity!r}")
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
+    fingerprint = str(encoder.clip_fingerprint())
+    dim = _probe_dim(encoder, processor, granularity)
+    enc = _Encoder(encoder, processor, granularity, batch_size, device, autocast_dtype)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    tmp.mkdir(parents=True)
+    counts = {"rows": 0, "frames": 0}
+    start = time.time()
+    try:
+        dim_box = [dim]
+        try:
+            built = datasets.Dataset.from_generator(
+                _cache_rows, features=cache_features(dim), cache_dir=str(tmp / "_build"),
+                gen_kwargs={"rows": dataset, "enc": enc, "dim_box": dim_box, "counts": counts},
+                fingerprint=uuid.uuid4().hex,
+            )
+        except datasets.exceptions.DatasetGenerationError as exc:  # the encoder's / reader's own error
+            if exc.__cause__ is not None:
+                raise exc.__cause__ from None
+            raise
+        built.save_to_disk(str(tmp / "data"))
+        del built
+        shutil.rmtree(tmp / "_build", ignore_errors=True)
+        info = {
+            "format_version": FORMAT_VERSION,
+            "fingerprint": fingerprint,
+            "granularity": granularity,
+            "dim": dim,
+            "processor": processor_settings(processor),
+            "processor_fingerprint": hashlib.sha256(
+                json.dumps(processor_settings(processor), sort_keys=True, default=str).encode()).hexdigest(),
+            "num_rows": counts["rows"],
+            "num_frames": counts["frames"],
+            "seconds": round(time.time() - start, 2),
+        }
+        (tmp / INFO_FILE).write_text(json.dumps(info, indent=2, default=str), encoding="utf-8")
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:6]}"
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def read_cache_info(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``feature_cache.json`` of a cache folder (fingerprint, granularity, dim, processor settings)."""
+    info_file = Path(path) / INFO_FILE
+    if not info_file.is_file():
+        raise FileNotFoundError(f"{path}: not a feature cache (no {INFO_FILE}; build it with build_feature_cache)")
+    return json.loads(info_file.read_text(encoding="utf-8"))
+
+
+def load_feature_cache(
+    path: str | os.PathLike, expected_fingerprint: str, *, granularity: str | None = None
+) -> datasets.Dataset:
+    """Load a cache made by the backbone with ``expected_fingerprint`` (and ``granularity`` when given).
+
+    Raises FeatureCacheMismatchError naming both fingerprints when the cache was made by another backbone.
+    """
+    info = read_cache_info(path)
+    if info.get("fingerprint") != expected_fingerprint:
+        raise FeatureCacheMismatchError(
+            f"feature cache {path} was built with backbone fingerprint {info.get('fingerprint')!r}, but the "
+            f"model's CLIP fingerprint is {expected_fingerprint!r}: the features belong to another backbone or "
+            "preprocessing; rebuild the cache with build_feature_cache for this model"
+        )
+    if granularity is not None and info.get("granularity") != granularity:
+        raise FeatureCacheMismatchError(
+            f"feature cache {path} holds {info.get('granularity')!r}-granularity text features, but "
+            f"{granularity!r} was asked for; rebuild it with granularity={granularity!r}"
+        )
+    return datasets.load_from_disk(str(Path(path) / "data"))
+
+
+class FeatureLookup:
+    """Cached features of a row, found by (split, trial, annotation_index): numpy (m, D) text, (T, D) images."""
+
+    def __init__(self, cache: datasets.Dataset) -> None:
+        self.cache = cache.with_format("numpy", columns=["text_embeds", "image_embeds"])
+        keys = cache.select_columns(["split", "trial", "annotation_index"])
+        self.index = {(r["split"], r["trial"], int(r["annotation_index"])): i for i, r in enumerate(keys)}
+
+    @staticmethod
+    def key(row: Mapping[str, Any]) -> tuple[str, str, int]:
+        return (row.get("split") or "", row.get("trial") or row["task_id"], int(row["annotation_index"]))
+
+    def __contains__(self, row: Mapping[str, Any]) -> bool:
+        return self.key(row) in self.index
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __call__(self, row: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        key = self.key(row)
+        if key not in self.index:
+            raise KeyError(f"no cached features for {key} (split, trial, annotation_index)")
+        item = self.cache[self.index[key]]
+        return {"text_embeds": np.asarray(item["text_embeds"], np.float32),
+                "image_embeds": np.asarray(item["image_embeds"], np.float32)}

@@ -1,0 +1,136 @@
+"""Feature cache (DESIGN 4.4): per-row text / frame embeddings, fingerprint check, atomic save."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_data_alfred import DEFAULT_LOWS, write_layouts, write_trial
+
+from liam_hf.data.alfred import load_alfred
+from liam_hf.data.feature_cache import (
+    FeatureCacheMismatchError,
+    FeatureLookup,
+    build_feature_cache,
+    load_feature_cache,
+    read_cache_info,
+)
+from liam_hf.processing.processing_liam import LiamProcessor
+
+DIM = 8
+
+
+class FakeEncoder:
+    """The three methods the cache needs (and the token-level one), deterministic, no model code."""
+
+    def __init__(self, seed: int = 0, fail_after: int | None = None) -> None:
+        g = torch.Generator().manual_seed(seed)
+        self.words = torch.randn(101, DIM, generator=g)
+        self.pixels = torch.randn(3, DIM, generator=g)
+        self.calls = 0
+        self.fail_after = fail_after
+
+    def get_text_features(self, input_ids: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise RuntimeError("encoder failed")
+        return self.words[input_ids % 101].mean(1)
+
+    def get_text_token_features(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.words[input_ids % 101], input_ids != 0
+
+    def get_image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return pixel_values.mean(dim=(2, 3)) @ self.pixels
+
+    def clip_fingerprint(self) -> str:
+        return hashlib.sha256(self.words.numpy().tobytes() + self.pixels.numpy().tobytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def processor() -> LiamProcessor:
+    return LiamProcessor(image_size=32)
+
+
+@pytest.fixture(scope="module")
+def rows(tmp_path_factory):
+    root = tmp_path_factory.mktemp("raw")
+    write_layouts(root)
+    write_trial(root, trial="trial_T2019_000", frames=True, num_anns=2)
+    write_trial(root, trial="trial_T2019_001", lows=DEFAULT_LOWS[:3], num_anns=1)  # no pixels
+    return load_alfred(root, "valid_seen", cache_dir=str(root / "hf"))
+
+
+@pytest.mark.parametrize("granularity", ["word", "sentence", "token"])
+def test_cache_holds_each_rows_features(rows, processor, tmp_path: Path, granularity: str) -> None:
+    enc = FakeEncoder()
+    out = build_feature_cache(rows, enc, processor, tmp_path / "cache", granularity=granularity, batch_size=4)
+    cache = load_feature_cache(out, enc.clip_fingerprint(), granularity=granularity)
+    assert len(cache) == len(rows) == 3
+    assert cache["task_id"] == rows["task_id"] and cache["annotation_index"] == rows["annotation_index"]
+    lookup = FeatureLookup(cache)
+    for row in rows:
+        got = lookup(row)
+        ids = processor.tokenize_instruction([row["goal"], *row["instructions"]], granularity)
+        if granularity == "token":
+            feats, valid = enc.get_text_token_features(ids)
+            want = feats[valid].numpy()
+        else:
+            want = enc.get_text_features(ids).numpy()
+        if granularity == "sentence":
+            assert len(want) == 1 + len(row["instructions"])
+        np.testing.assert_allclose(got["text_embeds"], want, rtol=1e-5, atol=1e-6)
+        if row["frames"]:
+            pix = processor.preprocess_images(row["frames"])
+            np.testing.assert_allclose(got["image_embeds"], enc.get_image_features(pix).numpy(), rtol=1e-5, atol=1e-6)
+            assert got["image_embeds"].shape == (len(row["actions"]), DIM)
+        else:
+            assert got["image_embeds"].shape == (0, DIM)
+    info = read_cache_info(out)
+    assert info["fingerprint"] == enc.clip_fingerprint() and info["granularity"] == granularity
+    assert info["processor"]["image_size"] == 32
+
+
+def test_other_backbone_is_refused_naming_both(rows, processor, tmp_path: Path) -> None:
+    enc, other = FakeEncoder(0), FakeEncoder(1)
+    out = build_feature_cache(rows, enc, processor, tmp_path / "cache")
+    with pytest.raises(FeatureCacheMismatchError) as err:
+        load_feature_cache(out, other.clip_fingerprint())
+    assert enc.clip_fingerprint() in str(err.value) and other.clip_fingerprint() in str(err.value)
+    with pytest.raises(FeatureCacheMismatchError, match="sentence"):
+        load_feature_cache(out, enc.clip_fingerprint(), granularity="sentence")
+    with pytest.raises(FileExistsError):
+        build_feature_cache(rows, enc, processor, out)
+
+
+def test_failed_build_leaves_nothing(rows, processor, tmp_path: Path) -> None:
+    out = tmp_path / "cache"
+    with pytest.raises(RuntimeError, match="encoder failed"):
+        build_feature_cache(rows, FakeEncoder(fail_after=2), processor, out)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_streaming_rows_and_overwrite(rows, processor, tmp_path: Path) -> None:
+    enc = FakeEncoder()
+    out = build_feature_cache(rows.to_iterable_dataset(num_shards=1), enc, processor, tmp_path / "c")
+    assert json.loads((out / "feature_cache.json").read_text())["num_rows"] == 3
+    build_feature_cache(rows.select([0]), enc, processor, out, overwrite=True)
+    assert len(load_feature_cache(out, enc.clip_fingerprint())) == 1
+
+
+def test_data_code_does_not_import_model_code() -> None:
+    """The data modules import no model code (the package __init__ aside): the encoder is duck-typed."""
+    import ast
+
+    import liam_hf.data.feature_cache as fc
+
+    for name in ("feature_cache.py", "alfred.py", "maps.py", "parquet.py"):
+        tree = ast.parse((Path(fc.__file__).parent / name).read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                assert "modeling" not in (node.module or ""), (name, node.module)
+            elif isinstance(node, ast.Import):
+                assert not any("modeling" in a.name for a in node.names), name
