@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from liam_hf.hub import register_auto_classes as _register_auto_classes
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
 from liam_hf.processing.processing_liam import LiamProcessor
-
-from liam_hf.hub import register_auto_classes as _register_auto_classes
 
 _register_auto_classes()
 

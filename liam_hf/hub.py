@@ -23,7 +23,14 @@ MODEL_AUTO_MAP: dict[str, str] = {
 PROCESSOR_AUTO_MAP: dict[str, str] = {"AutoProcessor": "processing_liam.LiamProcessor"}
 REMOTE_CODE_FILES: tuple[str, ...] = ("configuration_liam.py", "modeling_liam.py", "processing_liam.py")
 
-DEFAULT_TAGS: tuple[str, ...] = ("liam", "alfred", "embodied-ai", "vision-language", "open_clip", "custom_code")
+DEFAULT_TAGS: tuple[str, ...] = (
+    "liam",
+    "alfred",
+    "embodied-ai",
+    "vision-language",
+    "open_clip",
+    "custom_code",
+)
 DEFAULT_METRICS: tuple[str, ...] = ("accuracy", "f1")
 
 #: results keys -> (model-index metric type, display name).
@@ -34,6 +41,8 @@ _METRIC_NAMES: dict[str, tuple[str, str]] = {
     "i2a_accuracy": ("accuracy", "I2A matching accuracy"),
     "t2i_accuracy": ("accuracy", "T2I matching accuracy"),
 }
+
+_MAPS_LINE = "    maps=[semantic_maps],     # (T, C, H, W), H and W multiples of 60"
 
 _registered = False
 
@@ -167,8 +176,10 @@ def make_model_card(
     if str(backbone).startswith("MobileCLIP"):
         lines += [
             "",
-            "The paper's MobileCLIP-S0 has no open_clip config; this model uses the nearest one open_clip ships "
-            f"({backbone}).",
+            (
+                "The paper's MobileCLIP-S0 has no open_clip config; this model uses the nearest one open_clip "
+                f"ships ({backbone})."
+            ),
         ]
     lines += [
         "",
@@ -183,30 +194,37 @@ def make_model_card(
         '    instructions=[["Put a clean mug in the coffee machine.", "Turn left and go to the sink."]],',
         "    frames=[frames],          # one list of PIL images / HxWx3 uint8 arrays per episode",
         '    actions=[["MoveAhead", "RotateLeft", "<<stop>>"]],',
-        *(["    maps=[semantic_maps],     # (T, C, H, W), H and W multiples of 60"] if getattr(config, "use_map", True) else []),
+        *([_MAPS_LINE] if getattr(config, "use_map", True) else []),
         ")",
         "out = model(**batch)          # out.action_logits: (B, T, 14)",
         "```",
         "",
-        "The remote code (`configuration_liam.py`, `modeling_liam.py`, `processing_liam.py`) needs only torch, "
-        "transformers, open_clip, numpy and Pillow; `pip install liam-hf` gives the same classes without it.",
+        (
+            "The remote code (`configuration_liam.py`, `modeling_liam.py`, `processing_liam.py`) needs only "
+            "torch, transformers, open_clip, numpy and Pillow; `pip install liam-hf` gives the same classes "
+            "without it."
+        ),
     ]
     if rows:
         lines += ["", "## Results", "", "| split | metric | value |", "|---|---|---|"]
         lines += [f"| {split} | {_METRIC_NAMES.get(m, (m, m))[1]} | {v:.2f} |" for split, m, v in rows]
         lines += [
             "",
-            "Teacher-forced per-step action prediction (the true previous actions are fed in), padding ignored. "
-            "F1 is macro-F1: the mean of the per-class F1 over the 13 real classes (12 actions and `<<stop>>`) that "
-            "occur in the ground truth or the predictions. The paper does not say how its F1 averages, so compare "
-            "F1 with its Table 2 with care.",
+            (
+                "Teacher-forced per-step action prediction (the true previous actions are fed in), padding "
+                "ignored. F1 is macro-F1: the mean of the per-class F1 over the 13 real classes (12 actions and "
+                "`<<stop>>`) that occur in the ground truth or the predictions. The paper does not say how its F1 "
+                "averages, so compare F1 with its Table 2 with care."
+            ),
         ]
     lines += [
         "",
         "## Data",
         "",
-        "ALFRED (Shridhar et al., CVPR 2020), MIT License. Semantic maps are rasterised from the trajectory "
-        "metadata (no simulator).",
+        (
+            "ALFRED (Shridhar et al., CVPR 2020), MIT License. Semantic maps are rasterised from the trajectory "
+            "metadata (no simulator)."
+        ),
         "",
     ]
     card = ModelCard(f"---\n{card_data.to_yaml()}\n---\n\n" + "\n".join(lines))
@@ -225,7 +243,9 @@ def _write_folder(
     model.save_pretrained(directory, safe_serialization=safe_serialization)
     processor.save_pretrained(directory)
     (directory / "README.md").write_text(card, encoding="utf-8")
-    missing = [f for f in (*REMOTE_CODE_FILES, "config.json", "model.safetensors") if not (directory / f).exists()]
+    missing = [
+        f for f in (*REMOTE_CODE_FILES, "config.json", "model.safetensors") if not (directory / f).exists()
+    ]
     if missing:
         raise RuntimeError(f"the saved folder {directory} lacks {missing}; the remote-code load would fail")
     return directory

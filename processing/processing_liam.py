@@ -6,6 +6,19 @@ numpy, torch, transformers, open_clip and PIL.
 
 from __future__ import annotations
 
+import gzip
+import re
+import string
+from collections.abc import Mapping, Sequence
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+from transformers import BatchFeature, CLIPTokenizer, PreTrainedTokenizerBase
+from transformers.processing_utils import ProcessorMixin
+
 # --- Vocabularies (DESIGN 6.1, 6.2) -------------------------------------------------------------
 
 #: The 14 action classes in the authors' order, so their checkpoints line up.
@@ -80,24 +93,14 @@ def object_id(name: str | None, where: str = "") -> int:
         return OBJECT_TO_ID[NO_OBJECT]
     if name not in OBJECT_TO_ID:
         place = f" in {where}" if where else ""
-        raise ValueError(f"unknown object class {name!r}{place}; expected one of the 82 classes of DESIGN 6.2")
+        raise ValueError(
+            f"unknown object class {name!r}{place}; expected one of the 82 classes of DESIGN 6.2"
+        )
     return OBJECT_TO_ID[name]
 
 
 # --- Processor ----------------------------------------------------------------------------------
 
-import gzip  # noqa: E402
-import re  # noqa: E402
-import string  # noqa: E402
-from collections.abc import Mapping, Sequence  # noqa: E402
-from functools import lru_cache  # noqa: E402
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from PIL import Image  # noqa: E402
-from transformers import BatchFeature, CLIPTokenizer, PreTrainedTokenizerBase  # noqa: E402
-from transformers.processing_utils import ProcessorMixin  # noqa: E402
 
 #: Language granularities of DESIGN 1.2.
 GRANULARITIES: tuple[str, ...] = ("word", "sentence", "token")
@@ -122,7 +125,8 @@ def _clip_bpe_vocab() -> tuple[dict[str, int], tuple[tuple[str, str], ...]]:
     """The CLIP BPE vocabulary and merges, built from the file open_clip ships (no download)."""
     from open_clip.tokenizer import bytes_to_unicode, default_bpe
 
-    lines = gzip.open(default_bpe()).read().decode("utf-8").split("\n")
+    with gzip.open(default_bpe()) as f:
+        lines = f.read().decode("utf-8").split("\n")
     # Same slice as open_clip.tokenizer.SimpleTokenizer: 49152 - 256 - 2 merges after the version line.
     merges = tuple(tuple(line.split()) for line in lines[1 : 49152 - 256 - 2 + 1])
     symbols = list(bytes_to_unicode().values())
@@ -177,10 +181,10 @@ def image_preprocess_settings(
     Order as in `open_clip.create_model`: defaults, then the config's `preprocess_cfg`, then the
     pretrained tag's settings (a local checkpoint file adds none); the size is the vision tower's.
     """
+    from dataclasses import asdict
+
     import open_clip
     from open_clip.transform import PreprocessCfg, merge_preprocess_dict
-
-    from dataclasses import asdict
 
     cfg = merge_preprocess_dict(asdict(PreprocessCfg()), dict(clip_model_config.get("preprocess_cfg") or {}))
     if pretrained and name:
@@ -235,7 +239,9 @@ class LiamProcessor(ProcessorMixin):
         if tokenizer is None:
             tokenizer = build_clip_tokenizer(context_length)
         if language_granularity not in GRANULARITIES:
-            raise ValueError(f"language_granularity must be one of {GRANULARITIES}, got {language_granularity!r}")
+            raise ValueError(
+                f"language_granularity must be one of {GRANULARITIES}, got {language_granularity!r}"
+            )
         if interpolation not in ("bicubic", "bilinear"):
             raise ValueError(f"interpolation must be 'bicubic' or 'bilinear', got {interpolation!r}")
         if resize_mode not in ("shortest", "longest", "squash"):
@@ -268,7 +274,7 @@ class LiamProcessor(ProcessorMixin):
         pretrained: str | None = None,
         language_granularity: str = "word",
         map_channels: int | None = None,
-    ) -> "LiamProcessor":
+    ) -> LiamProcessor:
         """Build offline from an open_clip model name (or its config dict); `pretrained` (a tag) only
         selects that tag's image statistics, nothing is downloaded."""
         if clip_model_config is None:
@@ -293,14 +299,17 @@ class LiamProcessor(ProcessorMixin):
         )
 
     @classmethod
-    def from_config(cls, config: Any) -> "LiamProcessor":
+    def from_config(cls, config: Any) -> LiamProcessor:
         """Build the processor that matches a `LiamConfig`: its backbone config (with the pretrained tag's
         image statistics), language granularity and map channels (None when `use_map` is off)."""
         clip_model_config = dict(getattr(config, "clip_model_config", None) or {}) or None
         pretrained = getattr(config, "clip_pretrained", None)
         tag_cfg = getattr(config, "clip_preprocess_cfg", None)
         if clip_model_config is not None and tag_cfg:
-            clip_model_config["preprocess_cfg"] = {**(clip_model_config.get("preprocess_cfg") or {}), **tag_cfg}
+            clip_model_config["preprocess_cfg"] = {
+                **(clip_model_config.get("preprocess_cfg") or {}),
+                **tag_cfg,
+            }
             pretrained = None  # its settings are already in tag_cfg
         return cls.from_open_clip(
             getattr(config, "clip_model_name", "") or "",
@@ -342,7 +351,9 @@ class LiamProcessor(ProcessorMixin):
         elif isinstance(instruction, Sequence) and all(isinstance(p, str) for p in instruction):
             parts = list(instruction)
         else:
-            raise TypeError(f"{where} must be a string or a list of strings (goal, then steps), got {instruction!r}")
+            raise TypeError(
+                f"{where} must be a string or a list of strings (goal, then steps), got {instruction!r}"
+            )
         parts = [clean_text(p) for p in parts]
         parts = [p for p in parts if p]
         if not parts:
@@ -364,7 +375,11 @@ class LiamProcessor(ProcessorMixin):
         if not texts:
             return []
         enc = self.tokenizer(
-            list(texts), truncation=True, max_length=self.context_length, padding=False, split_special_tokens=True
+            list(texts),
+            truncation=True,
+            max_length=self.context_length,
+            padding=False,
+            split_special_tokens=True,
         )
         return [list(ids) for ids in enc["input_ids"]]
 
@@ -390,7 +405,9 @@ class LiamProcessor(ProcessorMixin):
         chunks = [ids[i : i + body] for i in range(0, max(len(ids), 1), body)]
         return self._pad_rows([[bos, *chunk, eos] for chunk in chunks])
 
-    def tokenize_instruction(self, instruction: str | Sequence[str], granularity: str | None = None) -> torch.Tensor:
+    def tokenize_instruction(
+        self, instruction: str | Sequence[str], granularity: str | None = None
+    ) -> torch.Tensor:
         """Token rows of one instruction at the processor's granularity: LongTensor (L, context_length).
 
         word / sentence: one CLIP-tokenised unit per row. token: the joined instruction cut into chunks of
@@ -409,7 +426,10 @@ class LiamProcessor(ProcessorMixin):
 
     def _batch_text(self, instructions: Any, granularity: str) -> dict[str, np.ndarray]:
         self._check_batch_list(instructions, "instructions")
-        rows = [self._instruction_rows(ins, granularity, f"instructions[{i}]") for i, ins in enumerate(instructions)]
+        rows = [
+            self._instruction_rows(ins, granularity, f"instructions[{i}]")
+            for i, ins in enumerate(instructions)
+        ]
         length = max(r.shape[0] for r in rows) if rows else 0
         input_ids = np.zeros((len(rows), length, self.context_length), dtype=np.int64)
         mask = np.zeros((len(rows), length), dtype=np.int64)
@@ -444,16 +464,21 @@ class LiamProcessor(ProcessorMixin):
             return frame
         if isinstance(frame, torch.Tensor):
             frame = frame.detach().cpu().numpy()
-        if isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8:
-            return Image.fromarray(frame)
-        raise ValueError(f"{where}: expected a PIL image or an HxWx3 uint8 array, got {_describe(frame)}")
+        message = f"{where}: expected a PIL image or an HxWx3 uint8 array, got {_describe(frame)}"
+        if not isinstance(frame, np.ndarray):
+            raise TypeError(message)
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(message)
+        return Image.fromarray(frame)
 
     def preprocess_images(self, frames: Sequence[Any], where: str = "frames") -> torch.Tensor:
         """CLIP-preprocess frames (PIL or HxWx3 uint8): FloatTensor (N, 3, S, S), as open_clip's preprocess."""
         if isinstance(frames, Image.Image) or (
             isinstance(frames, (np.ndarray, torch.Tensor)) and frames.ndim != 4
         ):
-            raise TypeError(f"{where} must be a list of frames (or a (N, H, W, 3) uint8 array), got {_describe(frames)}")
+            raise TypeError(
+                f"{where} must be a list of frames (or a (N, H, W, 3) uint8 array), got {_describe(frames)}"
+            )
         transform = self.image_transform
         tensors = [transform(self._to_pil(f, f"{where}[{i}]")) for i, f in enumerate(frames)]
         if not tensors:
@@ -473,7 +498,7 @@ class LiamProcessor(ProcessorMixin):
             if name == PAD_ACTION:
                 raise ValueError(f"{where}, step {t}: {PAD_ACTION!r} is padding, not an action")
             if not isinstance(name, str):
-                raise ValueError(f"{where}, step {t}: expected an action name, got {name!r}")
+                raise TypeError(f"{where}, step {t}: expected an action name, got {name!r}")
             ids.append(action_id(name, f"{where}, step {t}"))
         return ids
 
@@ -485,7 +510,7 @@ class LiamProcessor(ProcessorMixin):
         ids = []
         for t, name in enumerate(objects):
             if name is not None and not isinstance(name, str):
-                raise ValueError(f"{where}, step {t}: expected an object class or None, got {name!r}")
+                raise TypeError(f"{where}, step {t}: expected an object class or None, got {name!r}")
             if isinstance(name, str) and "|" in name:
                 name = name.split("|", 1)[0]
             ids.append(object_id(name, f"{where}, step {t}"))
@@ -511,9 +536,11 @@ class LiamProcessor(ProcessorMixin):
         if isinstance(maps, torch.Tensor):
             maps = maps.detach().cpu().numpy()
         if not isinstance(maps, np.ndarray):
-            raise ValueError(f"{where}: expected an array of shape (T, C, H, W), got {_describe(maps)}")
+            raise TypeError(f"{where}: expected an array of shape (T, C, H, W), got {_describe(maps)}")
         if maps.ndim != 4:
-            raise ValueError(f"{where}: expected an array of shape (T, C, H, W), got shape {tuple(maps.shape)}")
+            raise ValueError(
+                f"{where}: expected an array of shape (T, C, H, W), got shape {tuple(maps.shape)}"
+            )
         steps, channels, height, width = maps.shape
         if self.map_channels is not None and channels != self.map_channels:
             hint = ""
@@ -541,7 +568,7 @@ class LiamProcessor(ProcessorMixin):
         if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
             raise TypeError(
                 f"{name} must be a list with one entry per episode, got {_describe(value)}; "
-                f"wrap a single episode as [{name[:-1] if name.endswith('s') else name}]"
+                f"wrap a single episode as [{name.removesuffix('s')}]"
             )
         if batch_size is not None and len(value) != batch_size:
             raise ValueError(f"{name} has {len(value)} episodes but the batch has {batch_size}")
@@ -611,9 +638,13 @@ class LiamProcessor(ProcessorMixin):
                     )
                 episode["frames"] = self.preprocess_images(list(ep_frames), where=f"frames[{i}]").numpy()
             if "actions" in step_inputs:
-                episode["actions"] = np.asarray(self.encode_actions(step_inputs["actions"][i], f"actions[{i}]"))
+                episode["actions"] = np.asarray(
+                    self.encode_actions(step_inputs["actions"][i], f"actions[{i}]")
+                )
             if "objects" in step_inputs:
-                episode["objects"] = np.asarray(self.encode_objects(step_inputs["objects"][i], f"objects[{i}]"))
+                episode["objects"] = np.asarray(
+                    self.encode_objects(step_inputs["objects"][i], f"objects[{i}]")
+                )
             if "maps" in step_inputs:
                 episode["maps"] = self._pool_map(step_inputs["maps"][i], f"maps[{i}]")
             counts = {name: len(value) for name, value in episode.items()}

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-import liam_hf  # noqa: F401  (registers the Auto classes)
-from liam_hf import hub
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
 from liam_hf.processing.processing_liam import LiamProcessor
+
+import liam_hf  # noqa: F401  (registers the Auto classes)
+from liam_hf import hub
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,30 +29,38 @@ TINY_CLIP = {
 
 
 def tiny_config(**overrides) -> LiamConfig:
-    kwargs = dict(
-        clip_model_name="ViT-B-32",
-        clip_model_config=TINY_CLIP,
-        hidden_size=32,
-        num_attention_heads=2,
-        intermediate_size=32,
-        adapter_hidden_size=16,
-        max_position_embeddings=256,
-        map_channels=4,
-    )
+    kwargs = {
+        "clip_model_name": "ViT-B-32",
+        "clip_model_config": TINY_CLIP,
+        "hidden_size": 32,
+        "num_attention_heads": 2,
+        "intermediate_size": 32,
+        "adapter_hidden_size": 16,
+        "max_position_embeddings": 256,
+        "map_channels": 4,
+    }
     kwargs.update(overrides)
     return LiamConfig(**kwargs)
 
 
 def tiny_episodes(seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    return dict(
-        instructions=[["Put the apple in the fridge.", "Turn left.", "Pick up the apple!"], "Go to the sink."],
-        frames=[[rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)],
-                [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(2)]],  # fmt: skip
-        actions=[["MoveAhead", "PickupObject", "<<stop>>"], ["RotateLeft", "<<stop>>"]],
-        objects=[[None, "Apple", None], [None, None]],
-        maps=[rng.random((3, 4, 120, 120), dtype=np.float32), rng.random((2, 4, 120, 120), dtype=np.float32)],
-    )
+    return {
+        "instructions": [
+            ["Put the apple in the fridge.", "Turn left.", "Pick up the apple!"],
+            "Go to the sink.",
+        ],
+        "frames": [
+            [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)],
+            [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(2)],
+        ],
+        "actions": [["MoveAhead", "PickupObject", "<<stop>>"], ["RotateLeft", "<<stop>>"]],
+        "objects": [[None, "Apple", None], [None, None]],
+        "maps": [
+            rng.random((3, 4, 120, 120), dtype=np.float32),
+            rng.random((2, 4, 120, 120), dtype=np.float32),
+        ],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +95,13 @@ def test_processor_matches_the_model_config(tiny_model, tiny_processor):
 
 def test_saved_folder_has_weights_auto_map_and_remote_code(saved):
     names = set(os.listdir(saved))
-    assert {"model.safetensors", "config.json", "processor_config.json", "README.md", "tokenizer.json"} <= names
+    assert {
+        "model.safetensors",
+        "config.json",
+        "processor_config.json",
+        "README.md",
+        "tokenizer.json",
+    } <= names
     assert not any(n.endswith((".bin", ".pt", ".pth")) for n in names)  # safetensors only
     config = json.loads((saved / "config.json").read_text())
     assert config["model_type"] == "liam"
@@ -113,7 +127,9 @@ def test_auto_classes_load_the_saved_folder(saved, tiny_model, tiny_processor):
     assert type(model) is LiamForActionPrediction and type(processor) is LiamProcessor
     a, b = tiny_processor(**tiny_episodes()), processor(**tiny_episodes())
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
-    torch.testing.assert_close(_logits(model, processor), _logits(tiny_model, tiny_processor), rtol=0, atol=1e-6)
+    torch.testing.assert_close(
+        _logits(model, processor), _logits(tiny_model, tiny_processor), rtol=0, atol=1e-6
+    )
 
 
 def test_text_path_survives_save_and_load(saved, tiny_model, tiny_processor):
@@ -123,7 +139,9 @@ def test_text_path_survives_save_and_load(saved, tiny_model, tiny_processor):
     model = AutoModel.from_pretrained(saved).eval()
     ids = tiny_processor.encode_text(["pick up the apple", "turn left and walk to the sink"])
     with torch.no_grad():
-        torch.testing.assert_close(model.get_text_features(ids), tiny_model.get_text_features(ids), rtol=0, atol=1e-6)
+        torch.testing.assert_close(
+            model.get_text_features(ids), tiny_model.get_text_features(ids), rtol=0, atol=1e-6
+        )
 
 
 def test_pretraining_model_round_trips(tmp_path, tiny_processor):
@@ -162,7 +180,9 @@ def test_plain_save_pretrained_also_writes_remote_code(tmp_path, tiny_processor)
     config = json.loads((tmp_path / "m" / "config.json").read_text())
     assert config["auto_map"]["AutoConfig"] == "configuration_liam.LiamConfig"
     assert config["auto_map"]["AutoModel"] == "modeling_liam.LiamForActionPrediction"
-    assert {"configuration_liam.py", "modeling_liam.py", "model.safetensors"} <= set(os.listdir(tmp_path / "m"))
+    assert {"configuration_liam.py", "modeling_liam.py", "model.safetensors"} <= set(
+        os.listdir(tmp_path / "m")
+    )
     tiny_processor.save_pretrained(tmp_path / "p")  # a processor-only folder
     assert (tmp_path / "p" / "processing_liam.py").exists()
     assert type(AutoProcessor.from_pretrained(tmp_path / "p")) is LiamProcessor
@@ -177,7 +197,9 @@ RESULTS = {"valid_seen": {"accuracy": 78.08, "macro_f1": 71.69}, "valid_unseen":
 def test_model_card_metadata_and_results():
     from huggingface_hub import ModelCard
 
-    text = hub.make_model_card(tiny_config(), RESULTS, repo_id="someone/liam-tiny", datasets=["someone/alfred"])
+    text = hub.make_model_card(
+        tiny_config(), RESULTS, repo_id="someone/liam-tiny", datasets=["someone/alfred"]
+    )
     card = ModelCard(text)
     data = card.data
     assert data.library_name == "transformers"
@@ -185,7 +207,11 @@ def test_model_card_metadata_and_results():
     assert data.datasets == ["someone/alfred"]
     assert set(data.metrics) == {"accuracy", "f1"}
     got = {(r.dataset_split, r.metric_type): r.metric_value for r in data.eval_results}
-    assert got == {("valid_seen", "accuracy"): 78.08, ("valid_seen", "f1"): 71.69, ("valid_unseen", "accuracy"): 76.49}
+    assert got == {
+        ("valid_seen", "accuracy"): 78.08,
+        ("valid_seen", "f1"): 71.69,
+        ("valid_unseen", "accuracy"): 76.49,
+    }
     assert "macro-F1" in card.text and "13 real classes" in card.text
     assert 'AutoModel.from_pretrained("someone/liam-tiny", trust_remote_code=True)' in card.text
 
@@ -224,7 +250,9 @@ def fake_hub(monkeypatch):
         payload = {}
         for op in operations:
             source = op.path_or_fileobj
-            payload[op.path_in_repo] = Path(source).read_bytes() if isinstance(source, (str, Path)) else source
+            payload[op.path_in_repo] = (
+                Path(source).read_bytes() if isinstance(source, (str, Path)) else source
+            )
         calls["create_commit"].append({"repo_id": repo_id, "payload": payload, **kwargs})
         return CommitInfo(
             commit_url=f"https://huggingface.co/{repo_id}/commit/{'0' * 40}",
@@ -244,9 +272,13 @@ def fake_hub(monkeypatch):
 
 
 def test_push_uploads_model_processor_and_card_in_one_commit(fake_hub, tiny_model, tiny_processor, saved):
-    info = hub.push_to_hub(tiny_model, tiny_processor, "someone/liam-tiny", RESULTS, private=True, token="hf_x")
+    info = hub.push_to_hub(
+        tiny_model, tiny_processor, "someone/liam-tiny", RESULTS, private=True, token="hf_x"
+    )
     assert info.oid == "0" * 40
-    assert fake_hub["create_repo"] == [("someone/liam-tiny", {"repo_type": "model", "private": True, "exist_ok": True})]
+    assert fake_hub["create_repo"] == [
+        ("someone/liam-tiny", {"repo_type": "model", "private": True, "exist_ok": True})
+    ]
     (commit,) = fake_hub["create_commit"]
     payload = commit["payload"]
     assert commit["repo_id"] == "someone/liam-tiny"
@@ -261,7 +293,9 @@ def test_push_uploads_model_processor_and_card_in_one_commit(fake_hub, tiny_mode
 
 
 def test_push_dry_run_writes_the_folder_only(fake_hub, tmp_path, tiny_model, tiny_processor):
-    folder = hub.push_to_hub(tiny_model, tiny_processor, "someone/liam-tiny", RESULTS, dry_run_dir=tmp_path / "dry")
+    folder = hub.push_to_hub(
+        tiny_model, tiny_processor, "someone/liam-tiny", RESULTS, dry_run_dir=tmp_path / "dry"
+    )
     assert fake_hub == {"create_repo": [], "create_commit": []}
     assert {"model.safetensors", "config.json", "README.md", "processing_liam.py"} <= set(os.listdir(folder))
     assert "value: 78.08" in (Path(folder) / "README.md").read_text()

@@ -12,14 +12,13 @@ import numpy as np
 import open_clip
 import pytest
 import torch
-from PIL import Image
-
 from liam_hf.processing.processing_liam import (
     ACTIONS,
     PAD_ACTION_ID,
     LiamProcessor,
     clean_text,
 )
+from PIL import Image
 
 ALFRED_ROOT = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "alfred", "json_2.1.0")
 ALFRED_ROOT = os.environ.get("LIAM_ALFRED_JSON", ALFRED_ROOT)
@@ -98,7 +97,7 @@ def test_tokenizer_is_a_transformers_clip_tokenizer_with_open_clip_ids(processor
     text = "Pick up the apple on the counter."
     ids = tok(clean_text(text))["input_ids"]
     expected = oc_tokenizer([text])[0]
-    assert ids == expected[: len(ids)].tolist() and expected[len(ids):].eq(0).all()
+    assert ids == expected[: len(ids)].tolist() and expected[len(ids) :].eq(0).all()
     assert (tok.bos_token_id, tok.eos_token_id) == (49406, 49407)
 
 
@@ -165,7 +164,7 @@ def _reference_preprocess(frame: np.ndarray, size: int, mean, std, resample) -> 
     else:
         new_w, new_h = int(size * w / h), size
     img = img.resize((new_w, new_h), resample)
-    top, left = int(round((new_h - size) / 2.0)), int(round((new_w - size) / 2.0))
+    top, left = round((new_h - size) / 2.0), round((new_w - size) / 2.0)
     img = img.crop((left, top, left + size, top + size))
     x = np.asarray(img, dtype=np.float32).transpose(2, 0, 1) / 255.0
     return (x - np.asarray(mean, np.float32)[:, None, None]) / np.asarray(std, np.float32)[:, None, None]
@@ -255,7 +254,9 @@ def test_maps_are_average_pooled_to_60():
 
 def test_bad_maps_get_clear_errors():
     proc = LiamProcessor.from_open_clip("ViT-B-32", map_channels=4)
-    with pytest.raises(ValueError, match=r"maps\[0\]: expected an array of shape \(T, C, H, W\), got shape \(4, 240, 240\)"):
+    with pytest.raises(
+        ValueError, match=r"maps\[0\]: expected an array of shape \(T, C, H, W\), got shape \(4, 240, 240\)"
+    ):
         proc(maps=[np.zeros((4, 240, 240))])
     with pytest.raises(ValueError, match=r"maps\[0\]: expected 4 map channels .* channels-last"):
         proc(maps=[np.zeros((2, 240, 240, 4))])
@@ -315,18 +316,25 @@ def test_save_and_load_give_the_same_outputs(tmp_path):
                                         map_channels=4)  # fmt: skip
     proc.save_pretrained(tmp_path)
     loaded = LiamProcessor.from_pretrained(tmp_path)
-    kwargs = dict(
-        instructions=[["Put the mug in the sink.", "Walk ahead!! Then turn left."], "Go."],
-        frames=[[_frame(300, 300, 1), _frame(300, 300, 2)], [_frame(300, 300, 3)]],
-        actions=[["MoveAhead", "<<stop>>"], ["<<stop>>"]],
-        objects=[[None, None], [None]],
-        maps=[np.random.default_rng(0).random((2, 4, 240, 240)), np.zeros((1, 4, 240, 240))],
-    )
+    kwargs = {
+        "instructions": [["Put the mug in the sink.", "Walk ahead!! Then turn left."], "Go."],
+        "frames": [[_frame(300, 300, 1), _frame(300, 300, 2)], [_frame(300, 300, 3)]],
+        "actions": [["MoveAhead", "<<stop>>"], ["<<stop>>"]],
+        "objects": [[None, None], [None]],
+        "maps": [np.random.default_rng(0).random((2, 4, 240, 240)), np.zeros((1, 4, 240, 240))],
+    }
     a, b = proc(**kwargs), loaded(**kwargs)
     assert set(a) == set(b)
     for key in a:
         assert torch.equal(a[key], b[key]), key
-    for attr in ("language_granularity", "image_size", "image_mean", "image_std", "interpolation", "map_channels"):
+    for attr in (
+        "language_granularity",
+        "image_size",
+        "image_mean",
+        "image_std",
+        "interpolation",
+        "map_channels",
+    ):
         assert getattr(loaded, attr) == getattr(proc, attr), attr
 
 

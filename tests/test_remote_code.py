@@ -13,12 +13,11 @@ import sys
 from pathlib import Path
 
 import torch
-
-from liam_hf import hub
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import LiamProcessor
-
 from test_hub import tiny_config, tiny_episodes
+
+from liam_hf import hub
 
 #: What the copied files may import (DESIGN 3); the standard library aside.
 ALLOWED_IMPORTS = {"numpy", "torch", "transformers", "open_clip", "PIL", "safetensors"}
@@ -100,8 +99,16 @@ def test_remote_code_loads_without_liam_hf(tmp_path):
     (tmp_path / "loader.py").write_text(LOADER)
     out_path = tmp_path / "out.pt"
     proc = subprocess.run(
-        [sys.executable, str(tmp_path / "loader.py"), str(torch.get_num_threads()),
-         str(tmp_path / "episodes.pkl"), str(out_path), str(folder), repo_id],  # fmt: skip
+        [
+            sys.executable,
+            str(tmp_path / "loader.py"),
+            str(torch.get_num_threads()),
+            str(tmp_path / "episodes.pkl"),
+            str(out_path),
+            str(folder),
+            repo_id,
+        ],
+        check=False,
         cwd=tmp_path,
         env=env,
         capture_output=True,
