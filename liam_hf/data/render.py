@@ -151,38 +151,68 @@ def visible_faces(box: Box, eye: np.ndarray) -> list[str]:
 
 
 class Painter:
-    """Draws polygons given in world coordinates onto one frame."""
+    """Draws polygons given in world coordinates onto one frame (camera basis computed once)."""
 
     def __init__(self, camera: Camera, background: Color) -> None:
         self.camera = camera
-        self.eye = camera.basis()[0]
+        eye, right, up, fwd = camera.basis()
+        self.eye = eye
+        self.rot = np.stack([right, up, fwd], axis=1)  # world delta @ rot -> camera coordinates
+        self.half = camera.size / 2
+        self.focal = camera.focal
         self.image = Image.new("RGB", (camera.size, camera.size), background)
         self.draw = ImageDraw.Draw(self.image)
 
-    def polygon(self, world: np.ndarray, color: Color) -> None:
-        cam = self.camera.to_camera(world)
-        if (cam[:, 2] < NEAR).all():
+    def to_camera(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera coordinates (N, 3) and pixel coordinates (N, 2) (garbage where behind the camera)."""
+        cam = (world - self.eye) @ self.rot
+        z = np.maximum(cam[:, 2], NEAR)
+        px = np.empty((len(cam), 2))
+        px[:, 0] = self.half + self.focal * cam[:, 0] / z
+        px[:, 1] = self.half - self.focal * cam[:, 1] / z
+        return cam, px
+
+    def polygon_cam(self, cam: np.ndarray, px: np.ndarray, color: Color) -> None:
+        """Fill a polygon given by its camera and pixel coordinates (clipped at the near plane)."""
+        front = cam[:, 2] >= NEAR
+        if not front.any():
             return
-        if (cam[:, 2] < NEAR).any():
+        if not front.all():
             cam = _clip_near(cam)
             if len(cam) < 3:
                 return
-        px = self.camera.project(cam)
-        lim = 1e5
-        if (np.abs(px) > lim).any():
-            px = np.clip(px, -lim, lim)
+            px = self.camera.project(cam)
         s = self.camera.size
-        if (px[:, 0] < 0).all() or (px[:, 0] >= s).all() or (px[:, 1] < 0).all() or (px[:, 1] >= s).all():
+        lo, hi = px.min(axis=0), px.max(axis=0)
+        if hi[0] < 0 or hi[1] < 0 or lo[0] >= s or lo[1] >= s:
             return
+        if (np.abs(px) > 1e5).any():
+            px = np.clip(px, -1e5, 1e5)
         self.draw.polygon([(float(u), float(v)) for u, v in px], fill=color)
 
+    def polygon(self, world: np.ndarray, color: Color) -> None:
+        cam, px = self.to_camera(world)
+        self.polygon_cam(cam, px, color)
+
     def box(self, box: Box) -> None:
-        corners = box.corners()
-        for face in visible_faces(box, self.eye):
+        faces = visible_faces(box, self.eye)
+        if not faces:
+            return
+        cam, px = self.to_camera(box.corners())
+        if (cam[:, 2] < NEAR).all():
+            return
+        for face in faces:
             color = box.face_colors.get(face, box.color)
             if box.shade:
                 color = _shaded(color, _SHADE[face])
-            self.polygon(corners[list(_FACE_CORNERS[face])], color)
+            idx = list(_FACE_CORNERS[face])
+            self.polygon_cam(cam[idx], px[idx], color)
+
+    def tiles(self, corners: np.ndarray, tiles: list[tuple[tuple[int, int, int, int], Color]]) -> None:
+        """Many quads sharing one corner array (the floor checker): one transform for all of them."""
+        cam, px = self.to_camera(corners)
+        for idx, color in tiles:
+            self.polygon_cam(cam[list(idx)], px[list(idx)], color)
 
 
 def projected_bbox(camera: Camera, box: Box) -> list[int] | None:
@@ -202,17 +232,16 @@ def projected_bbox(camera: Camera, box: Box) -> list[int] | None:
 
 def render_frame(
     camera: Camera,
-    floor_tiles: list[tuple[np.ndarray, Color]],
+    floor_tiles: tuple[np.ndarray, list[tuple[tuple[int, int, int, int], Color]]],
     walls: list[tuple[np.ndarray, Color]],
     groups: list[Group],
     overlay: list[tuple[tuple[int, int, int, int], Color]] = (),
     background: Color = (205, 205, 212),
 ) -> Image.Image:
-    """Render one frame: floor and walls (never overlap from inside a convex room), groups far to near,
+    """Render one frame: floor (corners, quads of corner indices), walls (never overlap from inside a convex room), groups far to near,
     then 2D overlay rectangles (the held object)."""
     painter = Painter(camera, background)
-    for poly, color in floor_tiles:
-        painter.polygon(poly, color)
+    painter.tiles(*floor_tiles)
     for poly, color in walls:
         painter.polygon(poly, color)
     ex, ez = camera.x, camera.z

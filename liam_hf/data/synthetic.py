@@ -678,15 +678,18 @@ class Episode:
     def _static_geometry(self) -> tuple[list, list]:
         x0, x1, z0, z1 = self.fp.bounds
         pal = self.fp.palette
-        tiles = []
         step = 0.5
-        xs = np.arange(x0, x1 - 1e-9, step)
-        zs = np.arange(z0, z1 - 1e-9, step)
-        for a, tx in enumerate(xs):
-            for b, tz in enumerate(zs):
-                ux, uz = min(tx + step, x1), min(tz + step, z1)
-                poly = np.array([[tx, 0.0, tz], [ux, 0.0, tz], [ux, 0.0, uz], [tx, 0.0, uz]])
-                tiles.append((poly, pal["floor0" if (a + b) % 2 == 0 else "floor1"]))
+        xs = np.append(np.arange(x0, x1 - 1e-9, step), x1)
+        zs = np.append(np.arange(z0, z1 - 1e-9, step), z1)
+        gx, gz = np.meshgrid(xs, zs, indexing="ij")
+        corners = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], axis=1)
+        nzc = len(zs)
+        quads = []
+        for a in range(len(xs) - 1):
+            for b in range(len(zs) - 1):
+                k = a * nzc + b
+                quads.append(((k, k + nzc, k + nzc + 1, k + 1), pal["floor0" if (a + b) % 2 == 0 else "floor1"]))
+        tiles = (corners, quads)
         hgt = 2.6
         walls = [
             (np.array([[x0, 0, z1], [x1, 0, z1], [x1, hgt, z1], [x0, hgt, z1]], float), pal["+z"]),
