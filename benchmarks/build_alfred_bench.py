@@ -55,10 +55,23 @@ def main() -> None:
     work = Path(args.work or tempfile.mkdtemp(prefix="alfred-bench-"))
     out = work / "alfred-parquet"
     shutil.rmtree(out, ignore_errors=True)
-    results: dict = {"machine": f"{platform.node()} {os.cpu_count()} CPUs", "date": time.strftime("%Y-%m-%d %H:%M")}
+    results: dict = {
+        "machine": f"{platform.node()} {os.cpu_count()} CPUs",
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
 
-    cmd = [sys.executable, str(ROOT / "datasets_scripts" / "build_alfred.py"), "--alfred-root", args.alfred_root,
-           "--out", str(out), "--splits", "train", "valid_seen", "valid_unseen"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "datasets_scripts" / "build_alfred.py"),
+        "--alfred-root",
+        args.alfred_root,
+        "--out",
+        str(out),
+        "--splits",
+        "train",
+        "valid_seen",
+        "valid_unseen",
+    ]
     build = time_v(cmd)
     build["command"] = " ".join(["/usr/bin/time -v", *cmd[1:]])
     report = json.loads((out / "build_report.json").read_text())
@@ -83,7 +96,9 @@ def main() -> None:
     results["load_alfred_raw_train_uncached_s"] = round(time.time() - start, 2)
     assert len(ds) == 21025, len(ds)
 
-    rows = list(load_alfred(args.alfred_root, "valid_seen", annotations="first", cache_dir=str(work / "hf-cache")))
+    rows = list(
+        load_alfred(args.alfred_root, "valid_seen", annotations="first", cache_dir=str(work / "hf-cache"))
+    )
     classes = ("Cabinet", "Drawer", "Fridge", "Microwave", "Mug", "Apple", "Knife", "Box")
     for name, objs in (("maps_ms_per_episode_4ch", ()), ("maps_ms_per_episode_12ch", classes)):
         start = time.time()
@@ -91,8 +106,11 @@ def main() -> None:
         for r in rows:
             steps += semantic_maps(r, object_classes=objs).shape[0]
         dt = time.time() - start
-        results[name] = {"episodes": len(rows), "mean_steps": round(steps / len(rows), 1),
-                         "ms_per_episode": round(1000 * dt / len(rows), 1)}
+        results[name] = {
+            "episodes": len(rows),
+            "mean_steps": round(steps / len(rows), 1),
+            "ms_per_episode": round(1000 * dt / len(rows), 1),
+        }
     Path(args.output).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(json.dumps(results, indent=2))
     if not args.work:

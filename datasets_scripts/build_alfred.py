@@ -22,16 +22,28 @@ from liam_hf.data.parquet import DEFAULT_NUM_SHARDS, build_alfred_parquet
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--alfred-root", required=True, help="raw ALFRED folder (holding json_2.1.0/) or json_2.1.0 itself")
+    p.add_argument(
+        "--alfred-root", required=True, help="raw ALFRED folder (holding json_2.1.0/) or json_2.1.0 itself"
+    )
     p.add_argument("--out", required=True, help="output folder (must not exist unless --overwrite)")
     p.add_argument("--splits", nargs="+", default=["train", "valid_seen", "valid_unseen"], choices=SPLITS)
-    p.add_argument("--num-shards", type=int, default=DEFAULT_NUM_SHARDS,
-                   help="shards per split; a multiple of nodes x workers (default %(default)s)")
-    p.add_argument("--layouts-dir", default=None, help="FloorPlanN-layout.npy folder (default: <root>/layouts)")
+    p.add_argument(
+        "--num-shards",
+        type=int,
+        default=DEFAULT_NUM_SHARDS,
+        help="shards per split; a multiple of nodes x workers (default %(default)s)",
+    )
+    p.add_argument(
+        "--layouts-dir", default=None, help="FloorPlanN-layout.npy folder (default: <root>/layouts)"
+    )
     p.add_argument("--annotations", choices=["all", "first"], default="all")
-    p.add_argument("--skip-invalid", action="store_true", help="skip bad trials and list them in build_report.json")
+    p.add_argument(
+        "--skip-invalid", action="store_true", help="skip bad trials and list them in build_report.json"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace --out (atomically) if it exists")
-    p.add_argument("--push-to-hub", default=None, metavar="REPO", help="upload the build to this dataset repo")
+    p.add_argument(
+        "--push-to-hub", default=None, metavar="REPO", help="upload the build to this dataset repo"
+    )
     p.add_argument("--private", action="store_true", help="create the Hub repo private")
     return p.parse_args(argv)
 
@@ -40,13 +52,30 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     report = build_alfred_parquet(
-        args.alfred_root, args.out, args.splits, num_shards=args.num_shards, layouts_dir=args.layouts_dir,
-        skip_invalid=args.skip_invalid, annotations=args.annotations, overwrite=args.overwrite,
-        push_to_hub=args.push_to_hub, private=args.private,
+        args.alfred_root,
+        args.out,
+        args.splits,
+        num_shards=args.num_shards,
+        layouts_dir=args.layouts_dir,
+        skip_invalid=args.skip_invalid,
+        annotations=args.annotations,
+        overwrite=args.overwrite,
+        push_to_hub=args.push_to_hub,
+        private=args.private,
     )
     summary = {s: {k: v for k, v in i.items() if k != "rows_per_shard"} for s, i in report["splits"].items()}
-    print(json.dumps({"out": args.out, "seconds": report["seconds"], "splits": summary,
-                      "skipped": len(report["skipped"]), "unknown_objects": report["unknown_objects"]}, indent=2))
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "seconds": report["seconds"],
+                "splits": summary,
+                "skipped": len(report["skipped"]),
+                "unknown_objects": report["unknown_objects"],
+            },
+            indent=2,
+        )
+    )
     for entry in report["skipped"]:
         print(f"skipped {entry['split']} {entry['file']}: {entry['reason']}", file=sys.stderr)
     return 0

@@ -8,20 +8,29 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from liam_hf.data.alfred import FEATURES, AlfredFormatError, load_alfred
 from liam_hf.processing.processing_liam import OBJECT_TO_ID
 
+from liam_hf.data.alfred import FEATURES, AlfredFormatError, load_alfred
+
 REAL = Path("/work/shared/alfred")
-needs_real = pytest.mark.skipif(not (REAL / "json_2.1.0").is_dir(), reason="real ALFRED annotations not present")
+needs_real = pytest.mark.skipif(
+    not (REAL / "json_2.1.0").is_dir(), reason="real ALFRED annotations not present"
+)
 
 # --- a tiny ALFRED folder written in the real layout --------------------------------------------------
 
-NAV = {"MoveAhead_25": "MoveAhead", "RotateLeft_90": "RotateLeft", "RotateRight_90": "RotateRight",
-       "LookDown_15": "LookDown", "LookUp_15": "LookUp"}
+NAV = {
+    "MoveAhead_25": "MoveAhead",
+    "RotateLeft_90": "RotateLeft",
+    "RotateRight_90": "RotateRight",
+    "LookDown_15": "LookDown",
+    "LookUp_15": "LookUp",
+}
 
 
-def low_action(name: str, object_id: str | None = None, receptacle: str | None = None, high_idx: int = 0) -> dict:
+def low_action(
+    name: str, object_id: str | None = None, receptacle: str | None = None, high_idx: int = 0
+) -> dict:
     api: dict = {"action": NAV.get(name, name), "forceAction": True}
     if object_id:
         api["objectId"] = object_id
@@ -48,7 +57,9 @@ def write_layouts(root: Path, floor_plan: str = "FloorPlan1", size: int = 7) -> 
     r = (np.arange(size) - size // 2) * 0.25
     xs, zs = np.meshgrid(r, r)
     np.save(layouts / f"{floor_plan}-layout.npy", np.stack([xs.ravel(), zs.ravel()], 1).astype(np.float64))
-    (layouts / f"{floor_plan}-openable.json").write_text(json.dumps({"Cabinet|-01.25|+00.50|+00.00": [0, 0, 270, 30]}))
+    (layouts / f"{floor_plan}-openable.json").write_text(
+        json.dumps({"Cabinet|-01.25|+00.50|+00.00": [0, 0, 270, 30]})
+    )
     (layouts / f"{floor_plan}-objects.json").write_text(json.dumps(["Apple", "Sink", "Cabinet"]))
 
 
@@ -70,18 +81,48 @@ def write_trial(
     base = root / "json_2.1.0" / split
     trial_dir = base / trial if split.startswith("tests") else base / task / trial
     trial_dir.mkdir(parents=True, exist_ok=True)
-    init = {"action": "TeleportFull", "horizon": 30, "rotateOnTeleport": True, "rotation": 0, "x": 0.0,
-            "y": 0.9, "z": 0.0}
+    init = {
+        "action": "TeleportFull",
+        "horizon": 30,
+        "rotateOnTeleport": True,
+        "rotation": 0,
+        "x": 0.0,
+        "y": 0.9,
+        "z": 0.0,
+    }
     init.update(start or {})
-    poses = object_poses if object_poses is not None else [
-        {"objectName": "Apple_1a2b", "position": {"x": 0.5, "y": 0.9, "z": 0.25}, "rotation": {"x": 0, "y": 0, "z": 0}}]
+    poses = (
+        object_poses
+        if object_poses is not None
+        else [
+            {
+                "objectName": "Apple_1a2b",
+                "position": {"x": 0.5, "y": 0.9, "z": 0.25},
+                "rotation": {"x": 0, "y": 0, "z": 0},
+            }
+        ]
+    )
     data: dict = {
-        "scene": {"floor_plan": "FloorPlan1", "scene_num": 1, "init_action": init, "object_poses": poses,
-                  "object_toggles": [], "random_seed": 1, "dirty_and_empty": False},
+        "scene": {
+            "floor_plan": "FloorPlan1",
+            "scene_num": 1,
+            "init_action": init,
+            "object_poses": poses,
+            "object_toggles": [],
+            "random_seed": 1,
+            "dirty_and_empty": False,
+        },
         "task_id": trial,
-        "turk_annotations": {"anns": [
-            {"task_desc": f"  put the apple in the sink {i} ", "high_descs": [" go to the apple", "pick it up "],
-             "votes": [1]} for i in range(num_anns)]},
+        "turk_annotations": {
+            "anns": [
+                {
+                    "task_desc": f"  put the apple in the sink {i} ",
+                    "high_descs": [" go to the apple", "pick it up "],
+                    "votes": [1],
+                }
+                for i in range(num_anns)
+            ]
+        },
     }
     if plan:
         data["task_type"] = task.split("-")[0]
@@ -107,8 +148,13 @@ def write_trial(
 def tiny(tmp_path: Path) -> Path:
     write_layouts(tmp_path)
     write_trial(tmp_path, trial="trial_T20190101_000000_000001", frames=True)
-    write_trial(tmp_path, task="look_at_obj_in_light-Apple-None-DeskLamp-1", trial="trial_T20190101_000000_000002",
-                num_anns=3, lows=DEFAULT_LOWS[:3])
+    write_trial(
+        tmp_path,
+        task="look_at_obj_in_light-Apple-None-DeskLamp-1",
+        trial="trial_T20190101_000000_000002",
+        num_anns=3,
+        lows=DEFAULT_LOWS[:3],
+    )
     return tmp_path
 
 
@@ -119,13 +165,25 @@ def test_rows_columns_actions_objects(tiny: Path, tmp_path: Path) -> None:
     ds = load_alfred(tiny, "valid_seen", cache_dir=str(tmp_path / "cache"))
     assert len(ds) == 5 and ds.features == FEATURES
     row = ds[0]
-    assert row["trial"] == "look_at_obj_in_light-Apple-None-DeskLamp-1/trial_T20190101_000000_000002"  # sorted
-    assert row["goal"] == "put the apple in the sink 0" and row["instructions"] == ["go to the apple", "pick it up"]
+    assert (
+        row["trial"] == "look_at_obj_in_light-Apple-None-DeskLamp-1/trial_T20190101_000000_000002"
+    )  # sorted
+    assert row["goal"] == "put the apple in the sink 0" and row["instructions"] == [
+        "go to the apple",
+        "pick it up",
+    ]
     assert row["task_type"] == "look_at_obj_in_light" and row["floor_plan"] == "FloorPlan1"
     assert [r["annotation_index"] for r in ds] == [0, 1, 2, 0, 1]
     full = ds[3]
-    assert full["actions"] == ["LookDown_15", "MoveAhead_25", "RotateRight_90", "PickupObject", "MoveAhead_25",
-                               "PutObject", "<<stop>>"]
+    assert full["actions"] == [
+        "LookDown_15",
+        "MoveAhead_25",
+        "RotateRight_90",
+        "PickupObject",
+        "MoveAhead_25",
+        "PutObject",
+        "<<stop>>",
+    ]
     # receptacleObjectId wins over objectId; the class is the part before the first '|'
     assert full["objects"] == [None, None, None, "Apple", None, "Sink", None]
     assert full["high_idx"] == [0, 0, 0, 1, 2, 3, 3]
@@ -152,7 +210,8 @@ def test_annotations_first_and_streaming_match(tiny: Path, tmp_path: Path) -> No
     full = load_alfred(tiny, "valid_seen", cache_dir=str(tmp_path / "cache"))
     streamed = list(stream)
     assert [(r["trial"], r["annotation_index"], r["actions"]) for r in streamed] == [
-        (r["trial"], r["annotation_index"], r["actions"]) for r in full]
+        (r["trial"], r["annotation_index"], r["actions"]) for r in full
+    ]
 
 
 def test_tests_split_has_no_plan(tmp_path: Path) -> None:
@@ -203,7 +262,9 @@ def test_bad_input_names_file_and_field(tmp_path: Path, kind: str, field: str) -
     assert str(f) in str(err.value) and err.value.field == field
     # skip_invalid: the good trial stays, the bad one is reported with its reason
     report = tmp_path / "skipped.json"
-    ds = load_alfred(tmp_path, "valid_seen", skip_invalid=True, report_path=report, cache_dir=str(tmp_path / "c2"))
+    ds = load_alfred(
+        tmp_path, "valid_seen", skip_invalid=True, report_path=report, cache_dir=str(tmp_path / "c2")
+    )
     assert len(ds) == 2 and set(ds["task_id"]) == {good.name}
     skipped = json.loads(report.read_text())["skipped"]
     assert len(skipped) == 1 and skipped[0]["file"] == str(f) and skipped[0]["field"] == field
@@ -217,8 +278,13 @@ def test_unknown_object_class_error_or_no_object(tmp_path: Path) -> None:
         load_alfred(tmp_path, "valid_seen", cache_dir=str(tmp_path / "cache"))
     assert err.value.field == "plan.low_actions[0].api_action.objectId"
     report = tmp_path / "r.json"
-    ds = load_alfred(tmp_path, "valid_seen", unknown_objects="no_object", report_path=report,
-                     cache_dir=str(tmp_path / "c2"))
+    ds = load_alfred(
+        tmp_path,
+        "valid_seen",
+        unknown_objects="no_object",
+        report_path=report,
+        cache_dir=str(tmp_path / "c2"),
+    )
     assert ds[0]["objects"] == [None, None]
     assert json.loads(report.read_text())["unknown_objects"] == {"Teapot": 1}
 
@@ -266,7 +332,9 @@ def test_real_train_split() -> None:
 @needs_real
 def test_original_samples_with_images_and_frames(tmp_path: Path) -> None:
     """The untouched original format (images list + masks) reads; with raw_images/ it yields T frames."""
-    ds = load_alfred(REAL / "original_samples", "train", layouts_dir=REAL / "layouts", cache_dir=str(tmp_path / "c"))
+    ds = load_alfred(
+        REAL / "original_samples", "train", layouts_dir=REAL / "layouts", cache_dir=str(tmp_path / "c")
+    )
     assert len(ds) > 0 and all(r["frames"] == [] for r in ds)  # no pixels in the copy
     src = next((REAL / "original_samples/json_2.1.0/valid_seen").glob("*/*/traj_data.json"))
     dst = tmp_path / "root/json_2.1.0/valid_seen" / src.parent.parent.name / src.parent.name
@@ -277,5 +345,7 @@ def test_original_samples_with_images_and_frames(tmp_path: Path) -> None:
     (dst / "raw_images").mkdir()
     for image in json.loads(src.read_text())["images"]:
         Image.new("RGB", (4, 4)).save(dst / "raw_images" / Path(image["image_name"]).with_suffix(".jpg"))
-    rows = load_alfred(tmp_path / "root", "valid_seen", layouts_dir=REAL / "layouts", cache_dir=str(tmp_path / "c2"))
+    rows = load_alfred(
+        tmp_path / "root", "valid_seen", layouts_dir=REAL / "layouts", cache_dir=str(tmp_path / "c2")
+    )
     assert all(len(r["frames"]) == len(r["actions"]) for r in rows)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from liam_hf.processing.processing_liam import LiamProcessor
 from test_data_alfred import DEFAULT_LOWS, write_layouts, write_trial
 
 from liam_hf.data.alfred import load_alfred
@@ -19,7 +20,6 @@ from liam_hf.data.feature_cache import (
     load_feature_cache,
     read_cache_info,
 )
-from liam_hf.processing.processing_liam import LiamProcessor
 
 DIM = 8
 
@@ -85,7 +85,9 @@ def test_cache_holds_each_rows_features(rows, processor, tmp_path: Path, granula
         np.testing.assert_allclose(got["text_embeds"], want, rtol=1e-5, atol=1e-6)
         if row["frames"]:
             pix = processor.preprocess_images(row["frames"])
-            np.testing.assert_allclose(got["image_embeds"], enc.get_image_features(pix).numpy(), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(
+                got["image_embeds"], enc.get_image_features(pix).numpy(), rtol=1e-5, atol=1e-6
+            )
             assert got["image_embeds"].shape == (len(row["actions"]), DIM)
         else:
             assert got["image_embeds"].shape == (0, DIM)

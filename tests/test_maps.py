@@ -35,8 +35,20 @@ def room(actions: list[str], *, size: int = 17, rotation: float = 0.0, objects=N
     }
 
 
-WALK = ["MoveAhead_25", "MoveAhead_25", "RotateRight_90", "MoveAhead_25", "LookDown_15", "RotateLeft_90",
-        "MoveAhead_25", "RotateLeft_90", "RotateLeft_90", "MoveAhead_25", "LookUp_15", "<<stop>>"]
+WALK = [
+    "MoveAhead_25",
+    "MoveAhead_25",
+    "RotateRight_90",
+    "MoveAhead_25",
+    "LookDown_15",
+    "RotateLeft_90",
+    "MoveAhead_25",
+    "RotateLeft_90",
+    "RotateLeft_90",
+    "MoveAhead_25",
+    "LookUp_15",
+    "<<stop>>",
+]
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +98,10 @@ def test_one_blob_per_step_at_the_pose() -> None:
     for t in range(len(WALK)):
         on = np.argwhere(m[t, 2] > 0)
         assert len(on) == 25  # one 5 x 5 blob
-        assert on.min(0).tolist() == [rows[t] - 2, cols[t] - 2] and on.max(0).tolist() == [rows[t] + 2, cols[t] + 2]
+        assert on.min(0).tolist() == [rows[t] - 2, cols[t] - 2] and on.max(0).tolist() == [
+            rows[t] + 2,
+            cols[t] + 2,
+        ]
     pooled = semantic_maps(room(WALK))
     assert np.allclose(pooled[:, 2].sum(axis=(1, 2)), 25 / 16)
 
@@ -108,14 +123,14 @@ def test_real_cumulative_channels_never_shrink(real_rows: list[dict]) -> None:
 @pytest.mark.parametrize("k", [0, 3, 7])
 def test_changing_actions_from_k_on_leaves_maps_up_to_k(k: int) -> None:
     base = semantic_maps(room(WALK), object_classes=("Apple",))
-    other = WALK[:k] + ["RotateLeft_90", "MoveAhead_25", "MoveAhead_25", "LookDown_15"] + WALK[k + 4:]
+    other = WALK[:k] + ["RotateLeft_90", "MoveAhead_25", "MoveAhead_25", "LookDown_15"] + WALK[k + 4 :]
     changed = semantic_maps(room(other), object_classes=("Apple",))
     assert np.array_equal(base[: k + 1], changed[: k + 1])
     assert not np.array_equal(base, changed)
 
 
 def test_explored_is_floor_in_view_only() -> None:
-    m = semantic_maps(room([ "<<stop>>"]), resolution=240)
+    m = semantic_maps(room(["<<stop>>"]), resolution=240)
     explored = np.argwhere(m[0, 1] > 0)
     near, far = floor_range(np.array([30.0]))
     dist = np.hypot(explored[:, 0] - CENTRE, explored[:, 1] - CENTRE) * 0.05

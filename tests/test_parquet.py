@@ -19,7 +19,9 @@ NUM_TRIALS = 8
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("build_alfred", ROOT / "datasets_scripts" / "build_alfred.py")
+    spec = importlib.util.spec_from_file_location(
+        "build_alfred", ROOT / "datasets_scripts" / "build_alfred.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -31,8 +33,14 @@ def raw(tmp_path_factory) -> Path:
     write_layouts(root)
     for i in range(NUM_TRIALS):
         lows = DEFAULT_LOWS[: 2 + i % 5]
-        write_trial(root, task=f"pick_and_place_simple-Apple-None-Sink-{i % 3}", trial=f"trial_T2019_{i:03d}",
-                    lows=lows, num_anns=1 + i % 3, frames=True)
+        write_trial(
+            root,
+            task=f"pick_and_place_simple-Apple-None-Sink-{i % 3}",
+            trial=f"trial_T2019_{i:03d}",
+            lows=lows,
+            num_anns=1 + i % 3,
+            frames=True,
+        )
     write_trial(root, split="tests_seen", trial="trial_T2019_900", plan=False)
     return root
 
@@ -40,8 +48,19 @@ def raw(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def built(raw: Path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("built") / "alfred-parquet"
-    rc = _script().main(["--alfred-root", str(raw), "--out", str(out), "--splits", "valid_seen", "tests_seen",
-                         "--num-shards", "4"])
+    rc = _script().main(
+        [
+            "--alfred-root",
+            str(raw),
+            "--out",
+            str(out),
+            "--splits",
+            "valid_seen",
+            "tests_seen",
+            "--num-shards",
+            "4",
+        ]
+    )
     assert rc == 0
     return out
 
@@ -58,7 +77,9 @@ def _comparable(row: dict) -> dict:
 
 def test_layout_card_and_features(built: Path) -> None:
     files = sorted(p.name for p in (built / "data").iterdir())
-    assert [f for f in files if f.startswith("valid")] == [f"valid_seen-0000{i}-of-00004.parquet" for i in range(4)]
+    assert [f for f in files if f.startswith("valid")] == [
+        f"valid_seen-0000{i}-of-00004.parquet" for i in range(4)
+    ]
     assert "tests_seen-00000-of-00001.parquet" in files  # 1 trial: 1 shard
     card = (built / "README.md").read_text()
     assert "configs:" in card and "path: data/valid_seen-*.parquet" in card
@@ -85,8 +106,10 @@ def test_streaming_shards_equal_raw_reader_in_order(raw: Path, built: Path, tmp_
 
 def test_split_by_node_gives_disjoint_halves(built: Path) -> None:
     whole = [_key(r) for r in load_alfred(built, "valid_seen", streaming=True)]
-    halves = [[_key(r) for r in split_by_node(load_alfred(built, "valid_seen", streaming=True), rank, 2)]
-              for rank in range(2)]
+    halves = [
+        [_key(r) for r in split_by_node(load_alfred(built, "valid_seen", streaming=True), rank, 2)]
+        for rank in range(2)
+    ]
     assert halves[0] and halves[1]
     assert not set(halves[0]) & set(halves[1])
     assert sorted(halves[0] + halves[1]) == sorted(whole) and len(halves[0] + halves[1]) == len(whole)
@@ -102,7 +125,11 @@ def test_dataloader_two_workers_read_distinct_shards_every_row_once(built: Path)
         info = torch.utils.data.get_worker_info()
         return {"worker": -1 if info is None else info.id}
 
-    stream = load_alfred(built, "valid_seen", streaming=True).select_columns(["trial", "annotation_index"]).map(tag)
+    stream = (
+        load_alfred(built, "valid_seen", streaming=True)
+        .select_columns(["trial", "annotation_index"])
+        .map(tag)
+    )
     rows = list(DataLoader(stream, batch_size=None, num_workers=2, collate_fn=lambda r: r))
     whole = [_key(r) for r in load_alfred(built, "valid_seen", streaming=True)]
     assert sorted(_key(r) for r in rows) == sorted(whole) and len(rows) == len(whole)
@@ -111,8 +138,9 @@ def test_dataloader_two_workers_read_distinct_shards_every_row_once(built: Path)
     # each worker reads whole shards: the trials of a shard all come from one worker
     shard_of = {}
     for i in range(4):
-        part = datasets.load_dataset("parquet", data_files=str(built / f"data/valid_seen-0000{i}-of-00004.parquet"),
-                                     split="train")
+        part = datasets.load_dataset(
+            "parquet", data_files=str(built / f"data/valid_seen-0000{i}-of-00004.parquet"), split="train"
+        )
         shard_of.update({t: i for t in part["trial"]})
     for w in (0, 1):
         assert {shard_of[t] for t in by_worker[w]}.isdisjoint({shard_of[t] for t in by_worker[1 - w]})
@@ -128,8 +156,19 @@ def test_failed_build_leaves_nothing_that_looks_complete(raw: Path, tmp_path: Pa
     with pytest.raises(AlfredFormatError, match="traj_data.json"):
         build_alfred_parquet(bad_root, out, ["valid_seen"], num_shards=2)
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
-    rc = _script().main(["--alfred-root", str(bad_root), "--out", str(out), "--splits", "valid_seen",
-                         "--skip-invalid", "--num-shards", "2"])
+    rc = _script().main(
+        [
+            "--alfred-root",
+            str(bad_root),
+            "--out",
+            str(out),
+            "--splits",
+            "valid_seen",
+            "--skip-invalid",
+            "--num-shards",
+            "2",
+        ]
+    )
     assert rc == 0
     report = json.loads((out / "build_report.json").read_text())
     assert report["splits"]["valid_seen"]["rows"] == 2
@@ -156,8 +195,10 @@ def test_push_to_hub_uploads_the_build(raw: Path, tmp_path: Path, monkeypatch: p
 
     monkeypatch.setattr(huggingface_hub, "HfApi", FakeApi)
     build_alfred_parquet(raw, tmp_path / "o", ["valid_seen"], num_shards=2, push_to_hub="me/alfred")
-    assert calls == [("create", "me/alfred", "dataset"), ("upload", "me/alfred", ["README.md", "build_report.json",
-                                                                                   "data"])]
+    assert calls == [
+        ("create", "me/alfred", "dataset"),
+        ("upload", "me/alfred", ["README.md", "build_report.json", "data"]),
+    ]
 
 
 @pytest.mark.skipif(not Path("/work/shared/alfred/json_2.1.0").is_dir(), reason="real ALFRED not present")

@@ -60,7 +60,11 @@ FEATURES = datasets.Features(
         "high_idx": datasets.List(datasets.Value("int32")),  # subgoal index of each action
         "frames": datasets.List(datasets.Image()),  # one per action where pixels exist, else []
         "start_pose": {"x": _f32, "z": _f32, "rotation": _f32, "horizon": _f32},
-        "object_positions": {"class": datasets.List(_str), "x": datasets.List(_f32), "z": datasets.List(_f32)},
+        "object_positions": {
+            "class": datasets.List(_str),
+            "x": datasets.List(_f32),
+            "z": datasets.List(_f32),
+        },
         "reachable_positions": {"x": datasets.List(_f32), "z": datasets.List(_f32)},
     }
 )
@@ -114,9 +118,9 @@ def resolve_raw_root(source: str | os.PathLike) -> Path | None:
     path = Path(source)
     if (path / "json_2.1.0").is_dir():
         return path / "json_2.1.0"
-    if path.is_dir() and any((path / s).is_dir() for s in SPLITS):
-        if not list(path.glob("*.parquet")) and not list(path.glob("data/*.parquet")):
-            return path
+    has_splits = path.is_dir() and any((path / s).is_dir() for s in SPLITS)
+    if has_splits and not list(path.glob("*.parquet")) and not list(path.glob("data/*.parquet")):
+        return path
     return None
 
 
@@ -152,10 +156,12 @@ class LayoutStore:
             )
         try:
             arr = np.load(layout_file, allow_pickle=False)
-        except Exception as exc:  # noqa: BLE001 - re-raised with the file named
+        except Exception as exc:
             raise AlfredFormatError(layout_file, "<npy>", f"cannot read layout: {exc}") from exc
         if arr.ndim != 2 or arr.shape[1] != 2:
-            raise AlfredFormatError(layout_file, "<npy>", f"expected an (N, 2) array of [x, z], got {arr.shape}")
+            raise AlfredFormatError(
+                layout_file, "<npy>", f"expected an (N, 2) array of [x, z], got {arr.shape}"
+            )
         reachable = {"x": arr[:, 0].astype(np.float32).tolist(), "z": arr[:, 1].astype(np.float32).tolist()}
         openable: dict[str, list] = {"class": [], "x": [], "z": []}
         open_file = self.dir / f"{floor_plan}-openable.json"
@@ -178,7 +184,9 @@ def _parse_object_id(object_id: str, file: str, where: str) -> tuple[str, float,
     try:
         return parts[0], float(parts[1]), float(parts[3])
     except (IndexError, ValueError) as exc:
-        raise AlfredFormatError(file, where, f"expected an objectId 'Class|x|y|z', got {object_id!r}") from exc
+        raise AlfredFormatError(
+            file, where, f"expected an objectId 'Class|x|y|z', got {object_id!r}"
+        ) from exc
 
 
 # --- parsing one trial -----------------------------------------------------------------------------
@@ -227,7 +235,9 @@ def _discrete_action(low: Mapping, file: str, where: str) -> str:
     discrete = API_TO_DISCRETE.get(name, name)
     if discrete not in ACTIONS[:12]:
         raise AlfredFormatError(
-            file, field_name, f"unknown action {name!r}; expected one of {list(ACTIONS[:12])} or their api names"
+            file,
+            field_name,
+            f"unknown action {name!r}; expected one of {list(ACTIONS[:12])} or their api names",
         )
     return discrete
 
@@ -240,7 +250,9 @@ def step_object(low: Mapping, action: str, file: str, where: str) -> str | None:
     object_id = api.get("receptacleObjectId") or api.get("objectId")
     if not object_id or not isinstance(object_id, str):
         raise AlfredFormatError(
-            file, f"{where}.api_action.objectId", f"interaction {action} without an objectId / receptacleObjectId"
+            file,
+            f"{where}.api_action.objectId",
+            f"interaction {action} without an objectId / receptacleObjectId",
         )
     return object_id.split("|")[0]
 
@@ -277,7 +289,9 @@ def trial_frames(data: Mapping, trial_dir: Path, num_low: int, file: str) -> lis
     missing = [i for i in range(num_low) if i not in first]
     if missing:
         raise AlfredFormatError(
-            file, "images", f"no image for low_idx {missing[:5]}; expected images for every low action 0..{num_low - 1}"
+            file,
+            "images",
+            f"no image for low_idx {missing[:5]}; expected images for every low action 0..{num_low - 1}",
         )
     chosen = [first[i] for i in range(num_low)] + [images[-1]]
     paths = []
@@ -286,7 +300,9 @@ def trial_frames(data: Mapping, trial_dir: Path, num_low: int, file: str) -> lis
         if resolved is None:
             k = images.index(image)
             raise AlfredFormatError(
-                file, f"images[{k}].image_name", f"frame file {raw_dir / image['image_name']} not found (.png/.jpg)"
+                file,
+                f"images[{k}].image_name",
+                f"frame file {raw_dir / image['image_name']} not found (.png/.jpg)",
             )
         paths.append(str(resolved))
     return paths
@@ -315,15 +331,22 @@ def trial_rows(
     scene = _get(data, "scene", file, "", Mapping)
     floor_plan = _get(scene, "floor_plan", file, "scene", str)
     init = _get(scene, "init_action", file, "scene", Mapping)
-    pose = {k: float(_get(init, k, file, "scene.init_action", (int, float))) for k in ("x", "z", "rotation", "horizon")}
+    pose = {
+        k: float(_get(init, k, file, "scene.init_action", (int, float)))
+        for k in ("x", "z", "rotation", "horizon")
+    }
     poses = _get(scene, "object_poses", file, "scene", list)
     obj_pos: dict[str, list] = {"class": [], "x": [], "z": []}
     for k, entry in enumerate(poses):
         name = _get(entry, "objectName", file, f"scene.object_poses[{k}]", str)
         position = _get(entry, "position", file, f"scene.object_poses[{k}]", Mapping)
         obj_pos["class"].append(name.split("_")[0])
-        obj_pos["x"].append(float(_get(position, "x", file, f"scene.object_poses[{k}].position", (int, float))))
-        obj_pos["z"].append(float(_get(position, "z", file, f"scene.object_poses[{k}].position", (int, float))))
+        obj_pos["x"].append(
+            float(_get(position, "x", file, f"scene.object_poses[{k}].position", (int, float)))
+        )
+        obj_pos["z"].append(
+            float(_get(position, "z", file, f"scene.object_poses[{k}].position", (int, float)))
+        )
     reachable, openable = layouts.get(floor_plan, file)
     for key in ("class", "x", "z"):
         obj_pos[key] = obj_pos[key] + openable[key]
@@ -349,7 +372,8 @@ def trial_rows(
             if obj is not None and obj not in OBJECT_TO_ID:
                 if unknown_objects == "error":
                     raise AlfredFormatError(
-                        file, f"{where}.api_action.objectId",
+                        file,
+                        f"{where}.api_action.objectId",
                         f"object class {obj!r} is not in the 82-class vocabulary (DESIGN 6.2); "
                         "pass unknown_objects='no_object' to map it to NoObject",
                     )
@@ -385,7 +409,9 @@ def trial_rows(
         instructions = []
         for k, s in enumerate(steps):
             if not isinstance(s, str):
-                raise AlfredFormatError(file, f"{where}.high_descs[{k}]", f"expected str, got {type(s).__name__}")
+                raise AlfredFormatError(
+                    file, f"{where}.high_descs[{k}]", f"expected str, got {type(s).__name__}"
+                )
             instructions.append(s.strip())
         rows.append(
             {
@@ -427,15 +453,24 @@ def iter_raw_rows(
     for trial_dir in trial_dirs:
         try:
             rows = trial_rows(
-                trial_dir, split, layouts, annotations=annotations,  # type: ignore[arg-type]
-                unknown_objects=unknown_objects, unknown_counts=report.unknown_objects,  # type: ignore[arg-type]
-                split_dir=split_dir, embed_frames=embed_frames,
+                trial_dir,
+                split,
+                layouts,
+                annotations=annotations,  # type: ignore[arg-type]
+                unknown_objects=unknown_objects,
+                unknown_counts=report.unknown_objects,  # type: ignore[arg-type]
+                split_dir=split_dir,
+                embed_frames=embed_frames,
             )
         except (AlfredFormatError, OSError) as exc:
             if not skip_invalid:
                 raise
-            entry = {"trial": str(trial_dir), "file": getattr(exc, "file", str(trial_dir)),
-                     "field": getattr(exc, "field", "<io>"), "reason": str(exc)}
+            entry = {
+                "trial": str(trial_dir),
+                "file": getattr(exc, "file", str(trial_dir)),
+                "field": getattr(exc, "field", "<io>"),
+                "reason": str(exc),
+            }
             report.skipped.append(entry)
             logger.warning("skipping invalid trial %s: %s", trial_dir, exc)
             continue
@@ -459,7 +494,12 @@ def _stamp(files: Sequence[Path]) -> str:
 
 
 def _parquet_files(root: Path, split: str) -> list[str]:
-    patterns = [f"data/{split}-*.parquet", f"{split}/*.parquet", f"data/{split}/*.parquet", f"{split}-*.parquet"]
+    patterns = [
+        f"data/{split}-*.parquet",
+        f"{split}/*.parquet",
+        f"data/{split}/*.parquet",
+        f"{split}-*.parquet",
+    ]
     for pattern in patterns:
         files = sorted(glob.glob(os.path.join(glob.escape(str(root)), pattern)))
         if files:
@@ -469,7 +509,11 @@ def _parquet_files(root: Path, split: str) -> list[str]:
 
 def _looks_like_repo_id(source: str) -> bool:
     parts = source.split("/")
-    return 1 <= len(parts) <= 2 and all(p and not p.startswith(".") for p in parts) and not source.startswith("/")
+    return (
+        1 <= len(parts) <= 2
+        and all(p and not p.startswith(".") for p in parts)
+        and not source.startswith("/")
+    )
 
 
 def load_alfred(
@@ -521,8 +565,12 @@ def load_alfred(
             fingerprint = uuid.uuid4().hex
         try:
             return datasets.Dataset.from_generator(
-                iter_raw_rows, features=FEATURES, gen_kwargs=gen_kwargs, split=datasets.NamedSplit(split),
-                fingerprint=fingerprint, cache_dir=cache_dir,
+                iter_raw_rows,
+                features=FEATURES,
+                gen_kwargs=gen_kwargs,
+                split=datasets.NamedSplit(split),
+                fingerprint=fingerprint,
+                cache_dir=cache_dir,
             )
         except datasets.exceptions.DatasetGenerationError as exc:  # surface our error, not the wrapper
             cause = exc.__cause__
@@ -538,7 +586,11 @@ def load_alfred(
                 f"(expected data/{split}-*.parquet)"
             )
         ds = datasets.load_dataset(
-            "parquet", data_files={split: files}, split=split, streaming=streaming, features=FEATURES,
+            "parquet",
+            data_files={split: files},
+            split=split,
+            streaming=streaming,
+            features=FEATURES,
             cache_dir=cache_dir,
         )
     elif not _looks_like_repo_id(str(source)):

@@ -52,8 +52,16 @@ def cache_features(dim: int) -> datasets.Features:
 
 def processor_settings(processor: Any) -> dict[str, Any]:
     """The preprocessing settings of a processor that change the features (recorded in the cache)."""
-    keys = ("image_size", "image_mean", "image_std", "interpolation", "resize_mode", "fill_color", "context_length",
-            "clip_model_name")
+    keys = (
+        "image_size",
+        "image_mean",
+        "image_std",
+        "interpolation",
+        "resize_mode",
+        "fill_color",
+        "context_length",
+        "clip_model_name",
+    )
     return {k: getattr(processor, k) for k in keys if hasattr(processor, k)}
 
 
@@ -70,8 +78,15 @@ def _to_numpy(x: Any) -> np.ndarray:
 class _Encoder:
     """Runs the duck-typed encoder in no-grad mode (optionally under CPU/GPU autocast), in batches."""
 
-    def __init__(self, encoder: Any, processor: Any, granularity: str, batch_size: int, device: Any,
-                 autocast_dtype: Any) -> None:
+    def __init__(
+        self,
+        encoder: Any,
+        processor: Any,
+        granularity: str,
+        batch_size: int,
+        device: Any,
+        autocast_dtype: Any,
+    ) -> None:
         self.encoder, self.processor, self.granularity = encoder, processor, granularity
         self.batch_size, self.device, self.autocast_dtype = batch_size, device, autocast_dtype
         if granularity == "token" and not hasattr(encoder, "get_text_token_features"):
@@ -96,7 +111,10 @@ class _Encoder:
             chunk = ids[i : i + self.batch_size]
             if self.granularity == "token":
                 feats, valid = self._run(self.encoder.get_text_token_features, chunk)
-                feats, valid = _to_numpy(feats), np.asarray(valid.detach().cpu() if hasattr(valid, "detach") else valid)
+                feats, valid = (
+                    _to_numpy(feats),
+                    np.asarray(valid.detach().cpu() if hasattr(valid, "detach") else valid),
+                )
                 outs.append(feats[valid.astype(bool)])
             else:
                 outs.append(_to_numpy(self._run(self.encoder.get_text_features, chunk)))
@@ -112,8 +130,9 @@ class _Encoder:
         return np.concatenate(outs, 0)
 
 
-def _cache_rows(rows: Iterable[Mapping[str, Any]], enc: _Encoder, dim_box: list[int],
-                counts: dict[str, int]) -> Iterator[dict[str, Any]]:
+def _cache_rows(
+    rows: Iterable[Mapping[str, Any]], enc: _Encoder, dim_box: list[int], counts: dict[str, int]
+) -> Iterator[dict[str, Any]]:
     last_key, last_images = None, None
     for row in rows:
         text = enc.text(row)
@@ -174,7 +193,9 @@ def build_feature_cache(
         dim_box = [dim]
         try:
             built = datasets.Dataset.from_generator(
-                _cache_rows, features=cache_features(dim), cache_dir=str(tmp / "_build"),
+                _cache_rows,
+                features=cache_features(dim),
+                cache_dir=str(tmp / "_build"),
                 gen_kwargs={"rows": dataset, "enc": enc, "dim_box": dim_box, "counts": counts},
                 fingerprint=uuid.uuid4().hex,
             )
@@ -192,7 +213,8 @@ def build_feature_cache(
             "dim": dim,
             "processor": processor_settings(processor),
             "processor_fingerprint": hashlib.sha256(
-                json.dumps(processor_settings(processor), sort_keys=True, default=str).encode()).hexdigest(),
+                json.dumps(processor_settings(processor), sort_keys=True, default=str).encode()
+            ).hexdigest(),
             "num_rows": counts["rows"],
             "num_frames": counts["frames"],
             "seconds": round(time.time() - start, 2),
@@ -215,7 +237,9 @@ def read_cache_info(path: str | os.PathLike) -> dict[str, Any]:
     """The ``feature_cache.json`` of a cache folder (fingerprint, granularity, dim, processor settings)."""
     info_file = Path(path) / INFO_FILE
     if not info_file.is_file():
-        raise FileNotFoundError(f"{path}: not a feature cache (no {INFO_FILE}; build it with build_feature_cache)")
+        raise FileNotFoundError(
+            f"{path}: not a feature cache (no {INFO_FILE}; build it with build_feature_cache)"
+        )
     return json.loads(info_file.read_text(encoding="utf-8"))
 
 
@@ -264,5 +288,7 @@ class FeatureLookup:
         if key not in self.index:
             raise KeyError(f"no cached features for {key} (split, trial, annotation_index)")
         item = self.cache[self.index[key]]
-        return {"text_embeds": np.asarray(item["text_embeds"], np.float32),
-                "image_embeds": np.asarray(item["image_embeds"], np.float32)}
+        return {
+            "text_embeds": np.asarray(item["text_embeds"], np.float32),
+            "image_embeds": np.asarray(item["image_embeds"], np.float32),
+        }

@@ -60,7 +60,7 @@ def dead_reckon(start_pose: Mapping[str, float], actions: Sequence[str]) -> np.n
         if a in ("MoveAhead_25", "MoveAhead"):
             quarter = rot / 90.0
             if abs(quarter - round(quarter)) < 1e-9:  # exact unit steps: poses stay on the lattice
-                sx, sz = _UNIT[int(round(quarter)) % 4]
+                sx, sz = _UNIT[round(quarter) % 4]
             else:
                 sx, sz = np.sin(np.deg2rad(rot)), np.cos(np.deg2rad(rot))
             x, z = x + STEP_M * sx, z + STEP_M * sz
@@ -78,14 +78,19 @@ def dead_reckon(start_pose: Mapping[str, float], actions: Sequence[str]) -> np.n
 _UNIT = ((0.0, 1.0), (1.0, 0.0), (0.0, -1.0), (-1.0, 0.0))  # (dx, dz) for rotation 0, 90, 180, 270
 
 
-def world_to_cells(x: np.ndarray, z: np.ndarray, start_pose: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+def world_to_cells(
+    x: np.ndarray, z: np.ndarray, start_pose: Mapping[str, float]
+) -> tuple[np.ndarray, np.ndarray]:
     """Map cells (row, col) of world points: start at (120, 120), start heading along +col, right = +row."""
     r0 = np.deg2rad(float(start_pose["rotation"]))
     dx = np.asarray(x, dtype=np.float64) - float(start_pose["x"])
     dz = np.asarray(z, dtype=np.float64) - float(start_pose["z"])
     forward = dx * np.sin(r0) + dz * np.cos(r0)
     right = dx * np.cos(r0) - dz * np.sin(r0)
-    return (np.rint(CENTRE + right / CELL).astype(np.int64), np.rint(CENTRE + forward / CELL).astype(np.int64))
+    return (
+        np.rint(CENTRE + right / CELL).astype(np.int64),
+        np.rint(CENTRE + forward / CELL).astype(np.int64),
+    )
 
 
 # --- rays --------------------------------------------------------------------------------------------
@@ -144,9 +149,9 @@ def cast_rays(
     """
     near, far = floor_range(horizon)
     explored, obstacles, visible = [], [], []
-    extra = int(round(OBJECT_DEPTH / _RAY_SPACING))
+    extra = round(OBJECT_DEPTH / _RAY_SPACING)
     for i in range(len(rows)):
-        drow, dcol, d = _ray_template(int(round(float(heading[i]))) % 360)
+        drow, dcol, d = _ray_template(round(float(heading[i])) % 360)
         rr = rows[i] + drow
         cc = cols[i] + dcol
         inb = (rr >= 0) & (rr < GRID) & (cc >= 0) & (cc < GRID)
@@ -226,7 +231,9 @@ def semantic_maps(
     nav = navigable_grid(example["reachable_positions"], start)
 
     # distinct poses, each at the first step it occurs (all channels but 2 are cumulative)
-    key = np.stack([rows, cols, np.rint(heading).astype(np.int64), np.rint(poses[:, 3] * 10).astype(np.int64)], 1)
+    key = np.stack(
+        [rows, cols, np.rint(heading).astype(np.int64), np.rint(poses[:, 3] * 10).astype(np.int64)], 1
+    )
     _, first_idx = np.unique(key, axis=0, return_index=True)
     first_idx = np.sort(first_idx)
     explored, obstacles, visible = cast_rays(
@@ -297,8 +304,11 @@ def load_precomputed_maps(
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
         if path.is_dir():
-            files = sorted(f for f in glob.glob(os.path.join(glob.escape(str(path)), "*")) if
-                           Path(f).suffix in (".npy", ".npz", ".pt", ".pth"))
+            files = sorted(
+                f
+                for f in glob.glob(os.path.join(glob.escape(str(path)), "*"))
+                if Path(f).suffix in (".npy", ".npz", ".pt", ".pth")
+            )
             if not files:
                 raise FileNotFoundError(f"{path}: no per-step map files (.npy / .npz / .pt)")
             steps = [_load_array(Path(f)) for f in files]

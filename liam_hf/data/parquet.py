@@ -58,8 +58,14 @@ def shard_name(split: str, index: int, count: int) -> str:
 class ShardWriter:
     """Writes encoded rows to one Parquet file in bounded row groups (memory stays flat)."""
 
-    def __init__(self, path: str | os.PathLike, features: datasets.Features = FEATURES, *,
-                 rows_per_group: int = 256, bytes_per_group: int = 64 << 20) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        features: datasets.Features = FEATURES,
+        *,
+        rows_per_group: int = 256,
+        bytes_per_group: int = 64 << 20,
+    ) -> None:
         self.path = Path(path)
         self.features = features
         self.schema = features.arrow_schema
@@ -88,15 +94,20 @@ class ShardWriter:
         self.flush()
         self._writer.close()
 
-    def __enter__(self) -> ShardWriter:
+    def __enter__(self) -> ShardWriter:  # noqa: PYI034
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-def write_shards(rows_per_shard: Iterable[Iterable[dict[str, Any]]], out_dir: str | os.PathLike, split: str,
-                 count: int, features: datasets.Features = FEATURES) -> list[int]:
+def write_shards(
+    rows_per_shard: Iterable[Iterable[dict[str, Any]]],
+    out_dir: str | os.PathLike,
+    split: str,
+    count: int,
+    features: datasets.Features = FEATURES,
+) -> list[int]:
     """Write ``count`` shards of ``split`` into ``out_dir`` (one row iterable per shard); rows per shard."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -115,7 +126,8 @@ def dataset_card(splits: dict[str, dict[str, Any]], *, source: str, skipped: int
     """README.md with YAML configs so ``load_dataset(folder_or_repo)`` finds every split's shards."""
     config = "\n".join(f"  - split: {s}\n    path: data/{s}-*.parquet" for s in splits)
     table = "\n".join(
-        f"| {s} | {i['trials']:,} | {i['rows']:,} | {i['shards']} | {i['frames']:,} |" for s, i in splits.items()
+        f"| {s} | {i['trials']:,} | {i['rows']:,} | {i['shards']} | {i['frames']:,} |"
+        for s, i in splits.items()
     )
     return f"""---
 license: mit
@@ -180,7 +192,9 @@ def build_alfred_parquet(
     """Convert raw ALFRED splits to Parquet shards in ``out`` (atomically); returns the build report."""
     raw = resolve_raw_root(alfred_root)
     if raw is None:
-        raise FileNotFoundError(f"{alfred_root}: no json_2.1.0 folder (expected <root>/json_2.1.0/<split>/...)")
+        raise FileNotFoundError(
+            f"{alfred_root}: no json_2.1.0 folder (expected <root>/json_2.1.0/<split>/...)"
+        )
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
@@ -198,18 +212,33 @@ def build_alfred_parquet(
             trials = [str(t) for t in list_trials(raw, split)]
             count = max(1, min(num_shards, len(trials)))
             if count != num_shards:
-                logger.warning("%s: %d trials, so %d shards instead of %d", split, len(trials), count, num_shards)
+                logger.warning(
+                    "%s: %d trials, so %d shards instead of %d", split, len(trials), count, num_shards
+                )
             chunks = [c.tolist() for c in np.array_split(np.array(trials, dtype=object), count)]
             skip = SkipReport()
 
             def shard_rows(chunk: list[str], skip: SkipReport = skip, split: str = split) -> Iterable[dict]:
-                return iter_raw_rows(chunk, split, str(layouts), str(raw / split), annotations=annotations,
-                                     skip_invalid=skip_invalid, report=skip, embed_frames=True)
+                return iter_raw_rows(
+                    chunk,
+                    split,
+                    str(layouts),
+                    str(raw / split),
+                    annotations=annotations,
+                    skip_invalid=skip_invalid,
+                    report=skip,
+                    embed_frames=True,
+                )
 
             sizes = write_shards((shard_rows(c) for c in chunks), tmp / "data", split, count)
             frames = _count_frames(tmp / "data", split, count)
-            report["splits"][split] = {"trials": len(trials), "rows": sum(sizes), "shards": count,
-                                       "rows_per_shard": sizes, "frames": frames}
+            report["splits"][split] = {
+                "trials": len(trials),
+                "rows": sum(sizes),
+                "shards": count,
+                "rows_per_shard": sizes,
+                "frames": frames,
+            }
             report["skipped"] += [dict(e, split=split) for e in skip.skipped]
             for k, v in skip.unknown_objects.items():
                 report["unknown_objects"][k] = report["unknown_objects"].get(k, 0) + v
@@ -245,15 +274,20 @@ def _count_frames(data_dir: Path, split: str, count: int) -> int:
     return total
 
 
-def push_folder_to_hub(folder: str | os.PathLike, repo_id: str, *, private: bool = False,
-                       token: str | None = None) -> str:
+def push_folder_to_hub(
+    folder: str | os.PathLike, repo_id: str, *, private: bool = False, token: str | None = None
+) -> str:
     """Upload a build (shards + card) to a Hub dataset repo; returns the commit URL."""
     from huggingface_hub import HfApi
 
     api = HfApi(token=token)
     api.create_repo(repo_id, repo_type="dataset", private=private, exist_ok=True)
-    info = api.upload_folder(folder_path=str(folder), repo_id=repo_id, repo_type="dataset",
-                             commit_message="Upload ALFRED rows built by liam-hf build_alfred.py")
+    info = api.upload_folder(
+        folder_path=str(folder),
+        repo_id=repo_id,
+        repo_type="dataset",
+        commit_message="Upload ALFRED rows built by liam-hf build_alfred.py",
+    )
     return str(getattr(info, "commit_url", info))
 
 
