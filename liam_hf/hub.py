@@ -123,12 +123,14 @@ def make_model_card(
     dataset_type: str = "alfred",
     tags: Iterable[str] | None = None,
     license: str = "mit",
-    task: str = "action-prediction",
+    task: str | None = None,
+    pretraining: bool = False,
     description: str | None = None,
 ) -> str:
     """The README.md of a LIAM repo: YAML metadata (library_name, tags, datasets, metrics, model-index
     results when given) and a body with the configuration, usage and results.
 
+    `pretraining=True` describes a `LiamForContrastivePretraining` checkpoint (its task and usage).
     `results` maps an evaluation split to its metrics, e.g. `{"valid_seen": {"accuracy": 78.1,
     "macro_f1": 70.2}}`; `macro_f1` / `f1` is the mean per-class F1 over the 13 real classes (DESIGN 5.3).
     """
@@ -137,10 +139,21 @@ def make_model_card(
     backbone = getattr(config, "clip_model_name", None) or "open_clip"
     name = model_name or (repo_id.split("/")[-1] if repo_id else f"LIAM ({backbone})")
     rows = _results_rows(results)
+    if pretraining:
+        task = task or "contrastive-pretraining"
+        task_name = "LIAM contrastive pre-training (matching accuracy, DESIGN 1.6-1.7)"
+        auto_class, output_line = (
+            "AutoModelForPreTraining",
+            "out = model(**batch)          # out.loss, out.i2a_accuracy",
+        )
+    else:
+        task = task or "action-prediction"
+        task_name = "ALFRED action prediction (teacher-forced, per step)"
+        auto_class, output_line = "AutoModel", "out = model(**batch)          # out.action_logits: (B, T, 14)"
     eval_results = [
         EvalResult(
             task_type=task,
-            task_name="ALFRED action prediction (teacher-forced, per step)",
+            task_name=task_name,
             dataset_type=dataset_type,
             dataset_name=f"{dataset_name} {split}",
             dataset_split=split,
@@ -171,6 +184,16 @@ def make_model_card(
             "fused by a causal Transformer encoder."
         )
     )
+    if pretraining:
+        stage = getattr(config, "pretraining_stage", "image-action")
+        lines += [
+            "",
+            (
+                f"This is a contrastive pre-training checkpoint (stage `{stage}`): its CLIP towers and action "
+                "embedding initialise an action-prediction model with "
+                "`LiamForActionPrediction.from_pretraining(path)`."
+            ),
+        ]
     lines += ["", "## Configuration", "", "| setting | value |", "|---|---|"]
     lines += [f"| {label} | {value} |" for label, value in _config_summary(config)]
     if str(backbone).startswith("MobileCLIP"):
@@ -186,9 +209,9 @@ def make_model_card(
         "## Usage",
         "",
         "```python",
-        "from transformers import AutoModel, AutoProcessor",
+        f"from transformers import {auto_class}, AutoProcessor",
         "",
-        f'model = AutoModel.from_pretrained("{repo_id or "path/to/this/folder"}", trust_remote_code=True)',
+        f'model = {auto_class}.from_pretrained("{repo_id or "path/to/this/folder"}", trust_remote_code=True)',
         f'processor = AutoProcessor.from_pretrained("{repo_id or "path/to/this/folder"}", trust_remote_code=True)',
         "batch = processor(",
         '    instructions=[["Put a clean mug in the coffee machine.", "Turn left and go to the sink."]],',
@@ -196,7 +219,7 @@ def make_model_card(
         '    actions=[["MoveAhead", "RotateLeft", "<<stop>>"]],',
         *([_MAPS_LINE] if getattr(config, "use_map", True) else []),
         ")",
-        "out = model(**batch)          # out.action_logits: (B, T, 14)",
+        output_line,
         "```",
         "",
         (
@@ -264,6 +287,7 @@ def save_model_folder(
         from liam_hf.processing.processing_liam import LiamProcessor
 
         processor = LiamProcessor.from_config(model.config)
+    card_kwargs.setdefault("pretraining", type(model).__name__ == "LiamForContrastivePretraining")
     card = make_model_card(model.config, results, **card_kwargs)
     return _write_folder(model, processor, directory, card)
 

@@ -151,6 +151,8 @@ def test_pretraining_model_round_trips(tmp_path, tiny_processor):
     model = LiamForContrastivePretraining(tiny_config()).eval()
     folder = hub.save_model_folder(model, tiny_processor, tmp_path / "pre")
     assert json.loads((folder / "config.json").read_text())["auto_map"] == hub.MODEL_AUTO_MAP
+    card = (folder / "README.md").read_text()
+    assert "AutoModelForPreTraining.from_pretrained" in card and "contrastive pre-training checkpoint" in card
     loaded = AutoModelForPreTraining.from_pretrained(folder).eval()
     assert type(loaded) is LiamForContrastivePretraining
     state, loaded_state = model.state_dict(), loaded.state_dict()

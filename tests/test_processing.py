@@ -20,8 +20,13 @@ from liam_hf.processing.processing_liam import (
 )
 from PIL import Image
 
-ALFRED_ROOT = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "alfred", "json_2.1.0")
-ALFRED_ROOT = os.environ.get("LIAM_ALFRED_JSON", ALFRED_ROOT)
+#: Where the real ALFRED annotations are looked for: $LIAM_ALFRED_JSON, ../shared beside the repo, /work/shared.
+_ALFRED_CANDIDATES = [
+    os.environ.get("LIAM_ALFRED_JSON", ""),
+    os.path.join(os.path.dirname(__file__), "..", "..", "shared", "alfred", "json_2.1.0"),
+    "/work/shared/alfred/json_2.1.0",
+]
+ALFRED_ROOT = next((p for p in _ALFRED_CANDIDATES if p and os.path.isdir(p)), _ALFRED_CANDIDATES[-1])
 
 
 @pytest.fixture(scope="module")
