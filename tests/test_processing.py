@@ -106,6 +106,19 @@ def test_tokenizer_is_a_transformers_clip_tokenizer_with_open_clip_ids(processor
     assert (tok.bos_token_id, tok.eos_token_id) == (49406, 49407)
 
 
+@pytest.mark.parametrize("name", ["RN50", "MobileCLIP2-S0", "MobileCLIP-S1"])
+def test_other_backbones_tokenize_as_open_clip(name, alfred_annotations):
+    sentences = [s for goal, steps in alfred_annotations[:40] for s in [goal, *steps]]
+    proc = LiamProcessor.from_open_clip(name)
+    assert torch.equal(proc.encode_text(sentences), open_clip.get_tokenizer(name)(sentences))
+
+
+def test_tokenizer_truncation_keeps_the_end_token(processor, oc_tokenizer):
+    text = "walk to the counter and " * 30
+    ids = processor.tokenizer(clean_text(text), truncation=True)["input_ids"]
+    assert len(ids) == 77 and ids == oc_tokenizer([text])[0].tolist() and ids[-1] == 49407
+
+
 # --- language granularity ---------------------------------------------------------------------
 
 
