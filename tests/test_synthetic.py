@@ -83,26 +83,38 @@ def test_valid_unseen_floor_plans_never_in_train(synth: Path) -> None:
     assert plans["valid_seen"] <= plans["train"]
 
 
+def _check_plan(d: dict) -> None:
+    """ALFRED invariants of one trial's plan and annotations."""
+    low, high = d["plan"]["low_actions"], d["plan"]["high_pddl"]
+    assert 8 <= len(low) <= 90
+    assert high[-1]["discrete_action"]["action"] == "NoOp" and high[-1]["planner_action"]["action"] == "End"
+    assert [h["high_idx"] for h in high] == list(range(len(high)))
+    assert sorted({a["high_idx"] for a in low}) == list(range(len(high) - 1))
+    for a in low:
+        api, disc = a["api_action"]["action"], a["discrete_action"]["action"]
+        assert api in API_TO_DISCRETE and API_TO_DISCRETE[api] == disc and disc in ACTIONS[:12]
+        if disc in INTERACTION_ACTIONS:
+            oid = a["api_action"]["objectId"]
+            assert OBJECT_ID.match(oid) and oid.split("|")[0] in OBJECT_TO_ID
+            bbox, point = a["discrete_action"]["args"]["bbox"], a["discrete_action"]["args"]["point"]
+            assert 0 <= bbox[0] <= point[0] <= bbox[2] < 300 and 0 <= bbox[1] <= point[1] <= bbox[3] < 300
+            if disc == "PutObject":
+                assert OBJECT_ID.match(a["api_action"]["receptacleObjectId"])
+        else:
+            assert a["discrete_action"]["args"] == {} and a["api_action"]["forceAction"] is True
+    anns = d["turk_annotations"]["anns"]
+    assert anns
+    for ann in anns:
+        assert ann["task_desc"].strip() and len(ann["high_descs"]) == len(high) - 1
+        assert all(s.strip() for s in ann["high_descs"])
+
+
 def test_actions_are_valid_alfred_and_frames_match(synth: Path) -> None:
     for trial in _trials(synth):
         d = _load(trial)
-        low, high = d["plan"]["low_actions"], d["plan"]["high_pddl"]
-        assert 8 <= len(low) <= 90
-        assert high[-1]["discrete_action"]["action"] == "NoOp" and high[-1]["planner_action"]["action"] == "End"
-        assert [h["high_idx"] for h in high] == list(range(len(high)))
-        assert sorted({a["high_idx"] for a in low}) == list(range(len(high) - 1))
-        for a in low:
-            api, disc = a["api_action"]["action"], a["discrete_action"]["action"]
-            assert api in API_TO_DISCRETE and API_TO_DISCRETE[api] == disc and disc in ACTIONS[:12]
-            if disc in INTERACTION_ACTIONS:
-                oid = a["api_action"]["objectId"]
-                assert OBJECT_ID.match(oid) and oid.split("|")[0] in OBJECT_TO_ID
-                bbox, point = a["discrete_action"]["args"]["bbox"], a["discrete_action"]["args"]["point"]
-                assert 0 <= bbox[0] <= point[0] <= bbox[2] < 300 and 0 <= bbox[1] <= point[1] <= bbox[3] < 300
-                if disc == "PutObject":
-                    assert OBJECT_ID.match(a["api_action"]["receptacleObjectId"])
-            else:
-                assert a["discrete_action"]["args"] == {} and a["api_action"]["forceAction"] is True
+        _check_plan(d)
+        low = d["plan"]["low_actions"]
+        assert len(d["turk_annotations"]["anns"]) == 3
         # One frame per low action plus the last one, files present, 300 x 300 RGB.
         images = d["images"]
         assert len(images) == len(low) + 1
@@ -112,11 +124,20 @@ def test_actions_are_valid_alfred_and_frames_match(synth: Path) -> None:
         assert files == [im["image_name"] for im in images]
         with Image.open(trial / "raw_images" / files[0]) as im:
             assert im.size == (300, 300) and im.mode == "RGB"
-        anns = d["turk_annotations"]["anns"]
-        assert len(anns) == 3
-        for ann in anns:
-            assert ann["task_desc"].strip() and len(ann["high_descs"]) == len(high) - 1
-            assert all(s.strip() for s in ann["high_descs"])
+
+
+def test_every_task_type_and_slicing_appear_with_valid_plans(tmp_path: Path) -> None:
+    root = generate_synthetic_alfred(tmp_path / "plans", num_train=60, num_valid=1, render=False)
+    types, discrete = set(), set()
+    for trial in _trials(root):
+        d = _load(trial)
+        _check_plan(d)
+        types.add(d["task_type"] + ("/sliced" if d["pddl_params"]["object_sliced"] else ""))
+        discrete |= {a["discrete_action"]["action"] for a in d["plan"]["low_actions"]}
+    assert types >= {"pick_and_place_simple", "pick_and_place_simple/sliced", "pick_two_obj_and_place",
+                     "look_at_obj_in_light", "pick_heat_then_place_in_recep", "pick_cool_then_place_in_recep",
+                     "pick_clean_then_place_in_recep"}  # fmt: skip
+    assert discrete == set(ACTIONS[:12])
 
 
 def _poses(d: dict):

@@ -250,8 +250,7 @@ STEP_TEMPLATES = {
               "Put the {obj} in the sink, run the water, then pick it up."],
     "toggle": ["Turn on the {lamp}.", "Switch on the {lamp}.", "Turn the {lamp} on."],
     "slice": ["Cut the {obj} with the knife.", "Slice the {obj}.", "Use the knife to slice the {obj}."],
-    "put_knife_pickup": ["Put down the knife and pick up a slice of {obj}.",
-                         "Leave the knife {prep} the {recep} and take a piece of {obj}."],
+    "pickup_slice": ["Pick up a slice of {obj}.", "Take a piece of the sliced {obj}.", "Grab a slice of {obj}."],
 }  # fmt: skip
 
 
@@ -1050,7 +1049,8 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
     counts = {obj_cls: 2 if task_type == "pick_two_obj_and_place" else 1}
     # Where things start: mostly on surfaces; kitchen things sometimes in the fridge or a cabinet.
     hosts: dict[str, list[Receptacle]] = {}
-    if fp.room == "kitchen" and task_type not in ("pick_cool_then_place_in_recep", "pick_two_obj_and_place") and rng.random() < 0.2:
+    no_inside = ("pick_cool_then_place_in_recep", "pick_two_obj_and_place")
+    if fp.room == "kitchen" and task_type not in no_inside and not sliced and rng.random() < 0.2:
         inside = [r for r in recs if r.cls in ("Fridge", "Cabinet")]
         hosts[obj_cls] = [_pick(rng, inside)]
     # The destination: a surface other than where the object starts.
@@ -1121,11 +1121,12 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
         ep.subgoal("PutObject", ["knife", _pddl_name(host.cls)],
                    {"action": "PutObject", "objectId": knife.oid, "receptacleObjectId": host.oid})  # fmt: skip
         ep.put(host, ep.place_spot(host, rng))
+        ann_steps.append(("put", {"obj": "Knife", "recep": host.cls}))
         slice_id = target.oid + f"|{obj_cls}Sliced_1"
         ep.subgoal("PickupObject", [_pddl_name(obj_cls)], {"action": "PickupObject", "objectId": slice_id})
         target.slices_left = 3
         ep.pickup(target, slice_id)
-        ann_steps.append(("put_knife_pickup", {"obj": obj_cls, "recep": host.cls}))
+        ann_steps.append(("pickup_slice", {"obj": obj_cls}))
     else:
         goto_thing(target)
         pick_thing(target)
