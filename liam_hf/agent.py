@@ -91,7 +91,11 @@ class LiamAgent:
         if frame is None:
             raise ValueError("act() needs the current frame (a PIL image or an HxWx3 uint8 array)")
         size = config.image_size
-        if isinstance(frame, torch.Tensor) and frame.dtype.is_floating_point and tuple(frame.shape) == (3, size, size):
+        if (
+            isinstance(frame, torch.Tensor)
+            and frame.dtype.is_floating_point
+            and tuple(frame.shape) == (3, size, size)
+        ):
             pixels = frame.unsqueeze(0)  # already CLIP-preprocessed
         else:
             pixels = self.processor.preprocess_images([frame], where=f"frame of step {self._step}")
@@ -112,7 +116,9 @@ class LiamAgent:
             raise ValueError(
                 f"semantic_map of step {self._step} must have shape (C, H, W); got {tuple(semantic_map.shape)}"
             )
-        pooled = self.processor.preprocess_maps(semantic_map[None], where=f"semantic map of step {self._step}")
+        pooled = self.processor.preprocess_maps(
+            semantic_map[None], where=f"semantic map of step {self._step}"
+        )
         return {"maps": pooled.unsqueeze(0).to(self.device, torch.float32)}
 
     @torch.no_grad()

@@ -113,7 +113,9 @@ class LiamConfig(PretrainedConfig):
                 f"'text_cfg'; got {type(clip_model_config).__name__}"
             )
         if language_granularity not in LANGUAGE_GRANULARITIES:
-            raise ValueError(f"language_granularity={language_granularity!r}; expected one of {LANGUAGE_GRANULARITIES}")
+            raise ValueError(
+                f"language_granularity={language_granularity!r}; expected one of {LANGUAGE_GRANULARITIES}"
+            )
         if object_loss_steps not in OBJECT_LOSS_STEPS:
             raise ValueError(f"object_loss_steps={object_loss_steps!r}; expected one of {OBJECT_LOSS_STEPS}")
         if pretraining_stage not in PRETRAINING_STAGES:
@@ -123,7 +125,9 @@ class LiamConfig(PretrainedConfig):
                 f"hidden_size ({hidden_size}) must be a multiple of num_attention_heads ({num_attention_heads})"
             )
         if num_input_actions < 0:
-            raise ValueError(f"num_input_actions must be >= 0 (0 = all previous actions); got {num_input_actions}")
+            raise ValueError(
+                f"num_input_actions must be >= 0 (0 = all previous actions); got {num_input_actions}"
+            )
         if not 0.0 <= triple_alpha <= 1.0:
             raise ValueError(f"triple_alpha must be in [0, 1]; got {triple_alpha}")
         self.clip_model_name = clip_model_name

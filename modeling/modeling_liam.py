@@ -96,7 +96,7 @@ def load_open_clip_state_dict(path: str) -> dict[str, torch.Tensor]:
 
     try:
         state_dict = load_state_dict(str(path), device="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - re-raised with the file named
+    except Exception as err:
         raise ValueError(
             f"could not read open_clip weights from {path}: {err} (only safetensors files and plain tensor "
             "checkpoints are accepted; arbitrary pickles are refused)"
@@ -286,7 +286,9 @@ def liam_attention_mask(
     if num_input_actions > 0:
         visible_action = visible_action & (k_step >= q_step - num_input_actions)
     query_is_language = (query_type == TOKEN_LANGUAGE).unsqueeze(-1)
-    allowed = torch.where(query_is_language, key_is_language, key_is_language | visible_percept | visible_action)
+    allowed = torch.where(
+        query_is_language, key_is_language, key_is_language | visible_percept | visible_action
+    )
     allowed = allowed & key_valid.unsqueeze(-2)
     n_q, n_k = query_type.shape[-1], key_type.shape[-1]
     query_index = torch.arange(n_q, device=query_type.device) + query_offset
@@ -480,7 +482,7 @@ class LiamPreTrainedModel(PreTrainedModel):
     main_input_name = "pixel_values"
     supports_gradient_checkpointing = False
     _supports_sdpa = True
-    _no_split_modules = ["LiamEncoderLayer"]
+    _no_split_modules = ["LiamEncoderLayer"]  # noqa: RUF012 (transformers class attribute)
 
     # --- init and loading ----------------------------------------------------------------------
 
@@ -522,7 +524,9 @@ class LiamPreTrainedModel(PreTrainedModel):
         rebuild_open_clip_buffers(self.clip)
 
     @classmethod
-    def from_open_clip(cls, name: str, pretrained: str | None = None, **config_kwargs: Any) -> LiamPreTrainedModel:
+    def from_open_clip(
+        cls, name: str, pretrained: str | None = None, **config_kwargs: Any
+    ) -> LiamPreTrainedModel:
         """Build from an open_clip model name with random LIAM weights.
 
         `pretrained`: None (random CLIP weights, nothing downloaded), an open_clip tag (downloaded) or a local
@@ -560,7 +564,7 @@ class LiamPreTrainedModel(PreTrainedModel):
     def _check_ids(self, input_ids: torch.Tensor, name: str, ndim: int) -> None:
         length = self.config.context_length
         if input_ids.ndim != ndim or input_ids.shape[-1] != length:
-            expected = "(N, {})".format(length) if ndim == 2 else "(B, L, {})".format(length)
+            expected = f"(N, {length})" if ndim == 2 else f"(B, L, {length})"
             raise ValueError(f"{name} must have shape {expected}; got {_shape(input_ids)}")
 
     def get_text_features(self, input_ids: torch.Tensor) -> torch.Tensor:
@@ -584,16 +588,22 @@ class LiamPreTrainedModel(PreTrainedModel):
         """Pooled, projected CLIP image features: (N, 3, S, S) CLIP-normalised pixels -> (N, D_clip)."""
         size = self.config.image_size
         if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != (3, size, size):
-            raise ValueError(f"pixel_values must have shape (N, 3, {size}, {size}); got {_shape(pixel_values)}")
+            raise ValueError(
+                f"pixel_values must have shape (N, 3, {size}, {size}); got {_shape(pixel_values)}"
+            )
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
             return _pooled_image(self.clip.encode_image(pixel_values))
 
-    def encode_frames(self, pixel_values: torch.Tensor, step_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def encode_frames(
+        self, pixel_values: torch.Tensor, step_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """CLIP features of an episode batch: (B, T, 3, S, S) -> (B, T, D_clip); padded steps give zeros
         (and are not encoded)."""
         size = self.config.image_size
         if pixel_values.ndim != 5 or tuple(pixel_values.shape[2:]) != (3, size, size):
-            raise ValueError(f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}")
+            raise ValueError(
+                f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}"
+            )
         batch, steps = pixel_values.shape[:2]
         valid = (
             torch.ones(batch, steps, dtype=torch.bool, device=pixel_values.device)
@@ -638,7 +648,9 @@ class LiamPreTrainedModel(PreTrainedModel):
                 features = features.to(feats.dtype)
                 features[row_valid] = feats
                 token_valid[row_valid] = valid
-            return _compact(features.reshape(batch, rows * length, dim), token_valid.reshape(batch, rows * length))
+            return _compact(
+                features.reshape(batch, rows * length, dim), token_valid.reshape(batch, rows * length)
+            )
         features = input_ids.new_zeros((batch, rows, dim), dtype=torch.float32)
         if row_valid.any():
             feats = self.get_text_features(input_ids[row_valid])
@@ -685,7 +697,7 @@ class LiamForActionPrediction(LiamPreTrainedModel):
     encoder; action, object and goal-progress heads read at the frame tokens. Runs on a key/value cache
     (`use_cache` / `past_key_values`) for step-by-step agents."""
 
-    _tied_weights_keys = {"action_decoder.weight": "action_embeddings.weight"}
+    _tied_weights_keys = {"action_decoder.weight": "action_embeddings.weight"}  # noqa: RUF012
 
     def __init__(self, config: LiamConfig) -> None:
         super().__init__(config)
@@ -791,7 +803,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
             if value is None:
                 continue
             if value.ndim != expected_ndim[name] or value.ndim < 2:
-                raise ValueError(f"{name} must be {expected_ndim[name]}-D with (B, T) first; got {_shape(value)}")
+                raise ValueError(
+                    f"{name} must be {expected_ndim[name]}-D with (B, T) first; got {_shape(value)}"
+                )
             shapes[name] = tuple(value.shape[:2])
         if not shapes:
             return -1, -1
@@ -818,7 +832,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         if pixel_values is not None:
             size = config.image_size
             if tuple(pixel_values.shape[2:]) != (3, size, size):
-                raise ValueError(f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}")
+                raise ValueError(
+                    f"pixel_values must have shape (B, T, 3, {size}, {size}); got {_shape(pixel_values)}"
+                )
         if maps is not None:
             if not config.use_map:
                 raise ValueError("maps were given but this model has use_map=False")
@@ -906,7 +922,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
                     raise ValueError(
                         f"text_embeds must have shape (B, m, {config.clip_embed_dim}); got {_shape(text_embeds)}"
                     )
-                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(
+                    text_embeds.shape[:2]
+                ):
                     raise ValueError(
                         f"text_attention_mask must have shape (B, m) = {tuple(text_embeds.shape[:2])} with "
                         f"text_embeds; got {_shape(text_attention_mask)}"
@@ -930,7 +948,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
             if batch < 0:
                 raise ValueError("past_key_values was given without any new step inputs")
             if cache.batch_size != batch:
-                raise ValueError(f"past_key_values holds batch size {cache.batch_size}; the new steps have {batch}")
+                raise ValueError(
+                    f"past_key_values holds batch size {cache.batch_size}; the new steps have {batch}"
+                )
             text_length = cache.text_length
             t0 = cache.num_steps
 
@@ -939,7 +959,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         else:
             valid = step_mask.to(device=device, dtype=torch.bool)
         if use_cache and not bool(valid.all()):
-            raise ValueError("use_cache needs every step real (step_mask all ones); run padded batches without it")
+            raise ValueError(
+                "use_cache needs every step real (step_mask all ones); run padded batches without it"
+            )
         if bool((valid[:, 1:] & ~valid[:, :-1]).any()):
             raise ValueError("step_mask must mark real steps first, then padding")
 
@@ -976,7 +998,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
                 raise ValueError(
                     f"the cache has no action for step {t0 - 1}; pass previous_action_ids for the new steps"
                 )
-            first = pending if pending is not None else torch.full((batch,), pad, dtype=torch.long, device=device)
+            first = (
+                pending if pending is not None else torch.full((batch,), pad, dtype=torch.long, device=device)
+            )
             prev_actions = torch.cat([first.unsqueeze(1), action_ids[:, :-1]], dim=1)
             new_pending = action_ids[:, -1]
         elif steps == 0:
@@ -1001,7 +1025,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         # --- tokens --------------------------------------------------------------------------------
         parts_emb, parts_type, parts_step, parts_valid, parts_pos = [], [], [], [], []
 
-        def add(embeds: torch.Tensor, kind: int, step: torch.Tensor, ok: torch.Tensor, pos: torch.Tensor) -> None:
+        def add(
+            embeds: torch.Tensor, kind: int, step: torch.Tensor, ok: torch.Tensor, pos: torch.Tensor
+        ) -> None:
             parts_emb.append(embeds)
             parts_type.append(torch.full(step.shape, kind, dtype=torch.long, device=device))
             parts_step.append(step)
@@ -1038,8 +1064,10 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         new_step = torch.cat(parts_step, dim=1)
         new_valid = torch.cat(parts_valid, dim=1)
         positions = torch.cat(parts_pos, dim=1).clamp(min=0)
-        hidden = hidden + self.token_type_embeddings(new_type) + sinusoidal_positions(positions, hidden.shape[-1]).to(
-            hidden.dtype
+        hidden = (
+            hidden
+            + self.token_type_embeddings(new_type)
+            + sinusoidal_positions(positions, hidden.shape[-1]).to(hidden.dtype)
         )
         hidden = self.embed_dropout(self.embed_norm(hidden))
 
@@ -1078,7 +1106,14 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         loss = loss_action = loss_object = loss_progress = None
         if labels is not None:
             loss_action, loss_object, loss_progress = self._losses(
-                action_logits, object_logits, progress, labels, object_labels, action_ids, valid, cache is None
+                action_logits,
+                object_logits,
+                progress,
+                labels,
+                object_labels,
+                action_ids,
+                valid,
+                cache is None,
             )
             loss = loss_action
             if loss_object is not None:
@@ -1121,7 +1156,9 @@ class LiamForActionPrediction(LiamPreTrainedModel):
             keep_obj = valid & (object_labels != -100)
             if config.object_loss_steps == "interaction":
                 reference = labels
-                interaction = (reference >= INTERACTION_ACTION_IDS[0]) & (reference <= INTERACTION_ACTION_IDS[-1])
+                interaction = (reference >= INTERACTION_ACTION_IDS[0]) & (
+                    reference <= INTERACTION_ACTION_IDS[-1]
+                )
                 keep_obj = keep_obj & interaction
             loss_object = _masked_cross_entropy(object_logits, object_labels, keep_obj)
         loss_progress = None
@@ -1188,7 +1225,9 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
             & (acts < config.num_actions)
         )
         if not bool(pair_valid.any()):
-            raise ValueError("the batch holds no image-action pair (consecutive real frames with a real action)")
+            raise ValueError(
+                "the batch holds no image-action pair (consecutive real frames with a real action)"
+            )
         first = image_features[:, :-1][pair_valid]
         second = image_features[:, 1:][pair_valid]
         pair_actions = acts[pair_valid]
@@ -1227,7 +1266,9 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         if action_ids is None or action_ids.ndim != 2:
             raise ValueError(f"action_ids (B, T) are required; got {_shape(action_ids)}")
         if (pixel_values is None) == (image_embeds is None):
-            raise ValueError("pass exactly one of pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip)")
+            raise ValueError(
+                "pass exactly one of pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip)"
+            )
         frames = pixel_values if pixel_values is not None else image_embeds
         if tuple(frames.shape[:2]) != tuple(action_ids.shape):
             name = "pixel_values" if pixel_values is not None else "image_embeds"
@@ -1236,7 +1277,7 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
             )
         if step_mask is not None and tuple(step_mask.shape) != tuple(action_ids.shape):
             raise ValueError(f"step_mask must have shape {tuple(action_ids.shape)}; got {_shape(step_mask)}")
-        valid = (torch.ones_like(action_ids, dtype=torch.bool) if step_mask is None else step_mask.bool())
+        valid = torch.ones_like(action_ids, dtype=torch.bool) if step_mask is None else step_mask.bool()
         if pixel_values is not None:
             image_features = self.encode_frames(pixel_values, valid)
         else:
@@ -1259,11 +1300,15 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
                     input_ids, text_attention_mask, granularity="sentence"
                 )
             elif text_embeds is not None:
-                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+                if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(
+                    text_embeds.shape[:2]
+                ):
                     raise ValueError("text_attention_mask (B, m) is required with text_embeds (B, m, D)")
                 text_features, text_mask = text_embeds, text_attention_mask.bool()
             else:
-                raise ValueError("the triple stage needs input_ids (B, L, 77) or text_embeds + text_attention_mask")
+                raise ValueError(
+                    "the triple stage needs input_ids (B, L, 77) or text_embeds + text_attention_mask"
+                )
             if text_features.shape[0] != action_ids.shape[0]:
                 raise ValueError(
                     f"language batch size {text_features.shape[0]} != frames batch size {action_ids.shape[0]}"

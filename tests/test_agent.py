@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_CLIP_CONFIG
-
-from liam_hf.agent import AgentStep, LiamAgent
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import ACTIONS, LiamProcessor
+
+from liam_hf.agent import AgentStep, LiamAgent
 
 INSTRUCTION = ["Put a washed apple in the fridge.", "Turn left and walk to the sink.", "Pick up the apple."]
 EPISODE_ACTIONS = [
@@ -23,15 +23,15 @@ EPISODE_ACTIONS = [
 
 
 def make_model(**overrides) -> LiamForActionPrediction:
-    kwargs = dict(
-        clip_model_name="tiny",
-        clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG),
-        hidden_size=32,
-        num_attention_heads=4,
-        intermediate_size=64,
-        adapter_hidden_size=16,
-        initializer_range=0.2,  # large random weights: every input matters
-    )
+    kwargs = {
+        "clip_model_name": "tiny",
+        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
+        "hidden_size": 32,
+        "num_attention_heads": 4,
+        "intermediate_size": 64,
+        "adapter_hidden_size": 16,
+        "initializer_range": 0.2,  # large random weights: every input matters
+    }
     kwargs.update(overrides)
     torch.manual_seed(0)
     return LiamForActionPrediction(LiamConfig(**kwargs)).eval()
@@ -56,7 +56,11 @@ def processor(model) -> LiamProcessor:
 
 def full_forward(model, processor, frames, maps, actions) -> torch.Tensor:
     batch = processor(
-        instructions=[INSTRUCTION], frames=[frames], actions=[actions], maps=[np.stack(maps)], return_tensors="pt"
+        instructions=[INSTRUCTION],
+        frames=[frames],
+        actions=[actions],
+        maps=[np.stack(maps)],
+        return_tensors="pt",
     )
     with torch.no_grad():
         return model(**batch).action_logits[0]
@@ -87,7 +91,11 @@ def test_agent_feeds_back_its_own_previous_action(model, processor):
         logits.append(step.action_logits)
     # the full pass with the agent's own actions as history gives the same logits
     batch = processor(
-        instructions=[INSTRUCTION[0]], frames=[frames], actions=[taken], maps=[np.stack(maps)], return_tensors="pt"
+        instructions=[INSTRUCTION[0]],
+        frames=[frames],
+        actions=[taken],
+        maps=[np.stack(maps)],
+        return_tensors="pt",
     )
     with torch.no_grad():
         full = model(**batch).action_logits[0]

@@ -10,7 +10,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import TINY_CLIP_CONFIG
-
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import (
     LiamForActionPrediction,
@@ -20,14 +19,14 @@ from liam_hf.modeling.modeling_liam import (
 
 
 def tiny_config(**overrides) -> LiamConfig:
-    kwargs = dict(
-        clip_model_name="tiny",
-        clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG),
-        hidden_size=32,
-        num_attention_heads=4,
-        intermediate_size=64,
-        adapter_hidden_size=16,
-    )
+    kwargs = {
+        "clip_model_name": "tiny",
+        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
+        "hidden_size": 32,
+        "num_attention_heads": 4,
+        "intermediate_size": 64,
+        "adapter_hidden_size": 16,
+    }
     kwargs.update(overrides)
     return LiamConfig(**kwargs)
 
@@ -134,7 +133,9 @@ def test_triple_stage_weights_text_image_and_image_action(alpha):
     ids[2, 1] = 0  # padding row
     with torch.no_grad():
         out = model(pixel_values=pixels, action_ids=actions, input_ids=ids)
-        torch.testing.assert_close(out.loss, (1 - alpha) * out.loss_text_image + alpha * out.loss_image_action)
+        torch.testing.assert_close(
+            out.loss, (1 - alpha) * out.loss_text_image + alpha * out.loss_image_action
+        )
         # the text-image part by hand: mean frame vs mean instruction embedding, CLIP's symmetric CE
         frames = model.get_image_features(pixels.flatten(0, 1)).view(3, 4, -1).mean(1)
         texts = torch.stack(
@@ -152,15 +153,21 @@ def test_triple_stage_weights_text_image_and_image_action(alpha):
 def test_pretraining_trains_the_towers():
     model = make_model(pretraining_stage="triple").train()
     pixels = torch.randn(2, 3, 3, 32, 32)
-    out = model(pixel_values=pixels, action_ids=torch.tensor([[2, 4, 12], [3, 5, 12]]), input_ids=text_rows(2, 1))
+    out = model(
+        pixel_values=pixels, action_ids=torch.tensor([[2, 4, 12], [3, 5, 12]]), input_ids=text_rows(2, 1)
+    )
     out.loss.backward()
-    assert model.clip.visual.conv1.weight.grad is not None and model.clip.token_embedding.weight.grad is not None
+    assert (
+        model.clip.visual.conv1.weight.grad is not None and model.clip.token_embedding.weight.grad is not None
+    )
     assert model.action_embeddings.weight.grad is not None and model.temperature.grad is not None
 
 
 def test_bad_pretraining_inputs_are_clear_errors():
     model = make_model(pretraining_stage="triple")
-    with pytest.raises(ValueError, match=r"image_embeds \(B, T\) = \(1, 4\) but action_ids \(B, T\) = \(1, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"image_embeds \(B, T\) = \(1, 4\) but action_ids \(B, T\) = \(1, 3\)"
+    ):
         model(image_embeds=torch.zeros(1, 4, 32), action_ids=torch.zeros(1, 3, dtype=torch.long))
     with pytest.raises(ValueError, match="no image-action pair"):
         model(image_embeds=torch.zeros(1, 2, 32), action_ids=torch.tensor([[12, 13]]))
@@ -196,7 +203,10 @@ def test_contrastive_model_builds_from_open_clip_and_round_trips(tmp_path):
     loaded = LiamForContrastivePretraining.from_pretrained(tmp_path).eval()
     with torch.no_grad():
         torch.testing.assert_close(
-            loaded(image_embeds=feats, action_ids=actions).loss, model(image_embeds=feats, action_ids=actions).loss
+            loaded(image_embeds=feats, action_ids=actions).loss,
+            model(image_embeds=feats, action_ids=actions).loss,
         )
         ids = text_rows(1, 2)[0]
-        torch.testing.assert_close(loaded.get_text_features(ids), model.get_text_features(ids), rtol=0, atol=0)
+        torch.testing.assert_close(
+            loaded.get_text_features(ids), model.get_text_features(ids), rtol=0, atol=0
+        )

@@ -10,7 +10,6 @@ import time
 import pytest
 import torch
 from conftest import TINY_CLIP_CONFIG
-
 from liam_hf.modeling.configuration_liam import OPENAI_CLIP_MEAN, LiamConfig
 from liam_hf.modeling.modeling_liam import (
     TOKEN_ACTION,
@@ -26,16 +25,16 @@ ATOL = 1e-5
 
 
 def tiny_config(**overrides) -> LiamConfig:
-    kwargs = dict(
-        clip_model_name="tiny",
-        clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG),
-        hidden_size=32,
-        num_attention_heads=4,
-        intermediate_size=64,
-        adapter_hidden_size=16,
-        max_position_embeddings=256,
-        initializer_range=0.2,  # large random weights, so that every dependence shows in the outputs
-    )
+    kwargs = {
+        "clip_model_name": "tiny",
+        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
+        "hidden_size": 32,
+        "num_attention_heads": 4,
+        "intermediate_size": 64,
+        "adapter_hidden_size": 16,
+        "max_position_embeddings": 256,
+        "initializer_range": 0.2,  # large random weights, so that every dependence shows in the outputs
+    }
     kwargs.update(overrides)
     return LiamConfig(**kwargs)
 
@@ -60,12 +59,12 @@ def text_rows(batch: int, rows: list[int], seed: int = 0) -> torch.Tensor:
 
 def episode(batch: int = 2, steps: int = 6, seed: int = 0, size: int = 32, channels: int = 4) -> dict:
     g = torch.Generator().manual_seed(seed)
-    return dict(
-        input_ids=text_rows(batch, [3] * batch, seed),
-        pixel_values=torch.randn(batch, steps, 3, size, size, generator=g),
-        action_ids=torch.randint(0, 13, (batch, steps), generator=g),
-        maps=torch.rand(batch, steps, channels, 60, 60, generator=g),
-    )
+    return {
+        "input_ids": text_rows(batch, [3] * batch, seed),
+        "pixel_values": torch.randn(batch, steps, 3, size, size, generator=g),
+        "action_ids": torch.randint(0, 13, (batch, steps), generator=g),
+        "maps": torch.rand(batch, steps, channels, 60, 60, generator=g),
+    }
 
 
 def outputs(model: LiamForActionPrediction, **inputs) -> tuple[torch.Tensor, ...]:
@@ -85,7 +84,11 @@ def model() -> LiamForActionPrediction:
 def test_config_defaults_are_the_papers_and_rebuild_offline(tmp_path):
     config = LiamConfig()
     assert (config.hidden_size, config.num_hidden_layers, config.num_attention_heads) == (768, 2, 8)
-    assert (config.intermediate_size, config.num_input_actions, config.max_position_embeddings) == (768, 1, 1250)
+    assert (config.intermediate_size, config.num_input_actions, config.max_position_embeddings) == (
+        768,
+        1,
+        1250,
+    )
     assert config.object_loss_weight == config.progress_loss_weight == 0.1 and config.triple_alpha == 0.8
     assert config.clip_model_config["vision_cfg"]["patch_size"] == 32  # ViT-B-32 looked up and stored
     assert (config.image_size, config.context_length, config.image_mean) == (224, 77, list(OPENAI_CLIP_MEAN))
@@ -138,7 +141,9 @@ def test_attention_mask_follows_design_1_4():
         assert {steps[j] for j in (5, 6) if frame2[j]} == actions_seen_by_frame2
         frame0 = mask[2]
         assert not frame0[5:7].any() and not frame0[3:5].any() and not frame0[8:].any()  # no a_0, no future
-        assert torch.equal(mask[8], mask[3]) and torch.equal(mask[6], mask[3])  # map / action of step 1 = frame 1
+        assert torch.equal(mask[8], mask[3]) and torch.equal(
+            mask[6], mask[3]
+        )  # map / action of step 1 = frame 1
 
 
 # --- causality (DESIGN 1.4 invariant) --------------------------------------------------------------------
@@ -244,7 +249,9 @@ def test_save_load_gives_identical_outputs_text_path_included(model, tmp_path):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     ids = ep["input_ids"][0]
     with torch.no_grad():
-        torch.testing.assert_close(loaded.get_text_features(ids), model.get_text_features(ids), rtol=0, atol=0)
+        torch.testing.assert_close(
+            loaded.get_text_features(ids), model.get_text_features(ids), rtol=0, atol=0
+        )
     causal = torch.full((77, 77), float("-inf")).triu(1)
     assert torch.equal(loaded.clip.attn_mask, causal)
     assert loaded.action_decoder.weight is loaded.action_embeddings.weight
@@ -274,13 +281,13 @@ def test_ids_and_pixels_equal_precomputed_features(granularity):
         assert text_mask.sum().item() == (ep["input_ids"] != 0).sum().item()
     else:
         assert text_mask.sum(1).tolist() == rows.sum(1).tolist()
-    precomputed = dict(
-        text_embeds=text_embeds,
-        text_attention_mask=text_mask,
-        image_embeds=image_embeds,
-        action_ids=ep["action_ids"],
-        maps=ep["maps"],
-    )
+    precomputed = {
+        "text_embeds": text_embeds,
+        "text_attention_mask": text_mask,
+        "image_embeds": image_embeds,
+        "action_ids": ep["action_ids"],
+        "maps": ep["maps"],
+    }
     for a, b in zip(outputs(model, **ep), outputs(model, **precomputed)):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
 
@@ -349,7 +356,9 @@ def test_loss_terms_follow_design_1_5(model):
     target = torch.tensor([0.25, 0.5, 0.75, 1.0])
     torch.testing.assert_close(out.loss_progress, ((out.progress[0] - target) ** 2).mean())
     torch.testing.assert_close(out.loss, out.loss_action + 0.1 * out.loss_object + 0.1 * out.loss_progress)
-    torch.testing.assert_close(out_all.loss_action, ce(out.action_logits[0, :3], labels[0, :3]))  # -100 ignored
+    torch.testing.assert_close(
+        out_all.loss_action, ce(out.action_logits[0, :3], labels[0, :3])
+    )  # -100 ignored
     every = make_model(object_loss_steps="all")
     with torch.no_grad():
         out = every(**ep, labels=labels, object_labels=objects)
@@ -366,7 +375,9 @@ def test_mismatched_steps_and_shapes_are_clear_errors(model):
         model(**bad)
     with pytest.raises(ValueError, match=r"maps \(B, T\) = \(1, 2\)"):
         model(**dict(ep, maps=ep["maps"][:, :2]))
-    with pytest.raises(ValueError, match=r"maps must have shape \(B, T, 4, 60, 60\).*got \(1, 4, 3, 60, 60\)"):
+    with pytest.raises(
+        ValueError, match=r"maps must have shape \(B, T, 4, 60, 60\).*got \(1, 4, 3, 60, 60\)"
+    ):
         model(**dict(ep, maps=ep["maps"][:, :, :3]))
     with pytest.raises(ValueError, match=r"maps must have shape .*got \(1, 4, 4, 120, 120\)"):
         model(**dict(ep, maps=torch.zeros(1, 4, 4, 120, 120)))
@@ -448,7 +459,10 @@ def test_a_local_open_clip_checkpoint_loads(tmp_path, suffix):
     else:
         torch.save({"state_dict": {f"module.{k}": v for k, v in weights.items()}}, path)
     model = LiamForActionPrediction.from_open_clip(
-        "tiny", pretrained=str(path), clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG), hidden_size=32,
+        "tiny",
+        pretrained=str(path),
+        clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG),
+        hidden_size=32,
         num_attention_heads=4,
     )
     loaded = model.clip.state_dict()
@@ -459,9 +473,15 @@ def test_a_local_open_clip_checkpoint_loads(tmp_path, suffix):
 def test_weights_of_another_architecture_are_a_clear_error(tmp_path):
     path = tmp_path / "other.pt"
     torch.save(_tiny_clip_weights(width=64), path)
-    with pytest.raises(ValueError, match=r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs model \(77, 32\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs model \(77, 32\)",
+    ):
         LiamForActionPrediction.from_open_clip(
-            "tiny", pretrained=str(path), clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG), hidden_size=32,
+            "tiny",
+            pretrained=str(path),
+            clip_model_config=copy.deepcopy(TINY_CLIP_CONFIG),
+            hidden_size=32,
             num_attention_heads=4,
         )
     pickled = tmp_path / "pickle.pt"
