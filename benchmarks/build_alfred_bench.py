@@ -6,6 +6,7 @@
 2. Streaming the built shards (rows/s, one process).
 3. Semantic maps per episode (ms, 4 base channels and with 8 object channels) over valid_seen trials.
 4. The raw reader: ``load_alfred`` of train without the datasets cache (s).
+5. Streaming rows with frames: 40 synthetic trials (300 x 300 frames), with and without decoding them.
 
     python benchmarks/build_alfred_bench.py [--alfred-root /work/shared/alfred] [--work /tmp/alfred-bench]
 """
@@ -73,7 +74,7 @@ def main() -> None:
         "valid_unseen",
     ]
     build = time_v(cmd)
-    build["command"] = " ".join(["/usr/bin/time -v", *cmd[1:]])
+    build["command"] = " ".join(["/usr/bin/time -v python", *cmd[1:]])
     report = json.loads((out / "build_report.json").read_text())
     build["rows"] = {s: i["rows"] for s, i in report["splits"].items()}
     build["bytes_on_disk"] = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
@@ -111,6 +112,34 @@ def main() -> None:
             "mean_steps": round(steps / len(rows), 1),
             "ms_per_episode": round(1000 * dt / len(rows), 1),
         }
+    # streaming rows with pixels: synthetic mini-ALFRED (300 x 300 frames) through the same build
+    try:
+        from liam_hf.data.synthetic import generate_synthetic_alfred
+    except ImportError:
+        generate_synthetic_alfred = None
+    if generate_synthetic_alfred is not None:
+        syn = generate_synthetic_alfred(work / "synthetic", num_train=40, num_valid=4, seed=0, overwrite=True)
+        from liam_hf.data.parquet import build_alfred_parquet
+
+        build_alfred_parquet(syn, work / "synthetic-parquet", ["train"], num_shards=4, overwrite=True)
+        for decode in (False, True):
+            stream = load_alfred(work / "synthetic-parquet", "train", streaming=True)
+            start, n, frames = time.time(), 0, 0
+            for row in stream:
+                n += 1
+                frames += len(row["frames"])
+                if decode:
+                    for im in row["frames"]:
+                        im.load()
+            dt = time.time() - start
+            key = "stream_synthetic_frames_decoded" if decode else "stream_synthetic_frames"
+            results[key] = {
+                "rows": n,
+                "frames": frames,
+                "seconds": round(dt, 2),
+                "rows_per_s": round(n / dt, 1),
+                "frames_per_s": round(frames / dt),
+            }
     Path(args.output).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(json.dumps(results, indent=2))
     if not args.work:

@@ -289,6 +289,13 @@ def test_unknown_object_class_error_or_no_object(tmp_path: Path) -> None:
     assert json.loads(report.read_text())["unknown_objects"] == {"Teapot": 1}
 
 
+def test_missing_source_or_split_is_a_clear_error(tiny: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        load_alfred(tiny / "nowhere" / "json_2.1.0", "valid_seen")
+    with pytest.raises(FileNotFoundError, match="splits present"):
+        load_alfred(tiny, "valid_unseen")
+
+
 def test_missing_layout_is_a_clear_error(tmp_path: Path) -> None:
     write_trial(tmp_path)
     with pytest.raises(AlfredFormatError, match="layouts_dir"):

@@ -596,8 +596,10 @@ def load_alfred(
     elif not _looks_like_repo_id(str(source)):
         raise FileNotFoundError(f"{source}: no such folder (and not a Hub dataset repo id 'owner/name')")
     else:
-        ds = datasets.load_dataset(str(source), split=split, streaming=streaming, cache_dir=cache_dir)
-        ds = ds.cast(FEATURES) if not streaming else ds
+        # a Hub dataset repo written by build_alfred.py (works offline from the local Hub cache)
+        ds = datasets.load_dataset(
+            str(source), split=split, streaming=streaming, cache_dir=cache_dir, features=FEATURES
+        )
     if annotations == "first":
         ds = ds.filter(lambda row: row["annotation_index"] == 0)
     return ds

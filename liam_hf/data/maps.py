@@ -38,7 +38,7 @@ BLOB = 2  #: half-size of the 5 x 5 location blob and of an object's footprint, 
 OBJECT_DEPTH = 0.75  #: metres past a ray's first obstacle where objects (on / in furniture) are still seen
 NUM_BASE_CHANNELS = 4
 
-_RAY_SPACING = 0.025  # metres between samples along a ray (half a cell)
+_RAY_SPACING = 0.05  # metres between samples along a ray (one cell; obstacles are 5 x 5 cell squares)
 _NUM_RAYS = 121  # over the 60 degree field of view: < 5 cm apart at 5 m
 
 
@@ -143,6 +143,8 @@ def cast_rays(
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Per pose, the flat cell indices (explored floor, obstacles, object-visible cells) seen from it.
 
+    The index arrays may repeat cells (several rays cross one cell).
+
     A ray runs from the agent to the far edge of the view and stops at its first non-navigable cell (or the
     map edge), which becomes an obstacle. Explored = navigable samples before the stop inside the visible
     floor range; objects are seen up to ``OBJECT_DEPTH`` past the stop (they stand on / in furniture).
@@ -168,12 +170,12 @@ def cast_rays(
         idx = np.arange(s)[None, :]
         before = idx < stop[:, None]
         seen_floor = before & within & (d[None, :] >= near[i])
-        explored.append(np.unique(flat[seen_floor]))
+        explored.append(flat[seen_floor])
         ray_ids = np.nonzero(has_stop)[0]
         stop_cells = flat[ray_ids, stop[ray_ids]]
-        obstacles.append(np.unique(stop_cells[inb[ray_ids, stop[ray_ids]]]))
+        obstacles.append(stop_cells[inb[ray_ids, stop[ray_ids]]])
         vis = (idx < (stop[:, None] + extra)) & within & inb
-        visible.append(np.unique(flat[vis]))
+        visible.append(flat[vis])
     return explored, obstacles, visible
 
 
@@ -183,10 +185,9 @@ def cast_rays(
 def _first_seen(cells: list[np.ndarray], times: np.ndarray) -> np.ndarray:
     """(240*240,) first time each cell appears in cells[i] (seen at time times[i]); a large value if never."""
     first = np.full(GRID * GRID, np.iinfo(np.int64).max, dtype=np.int64)
-    if cells:
-        idx = np.concatenate(cells)
-        t = np.concatenate([np.full(len(c), times[i], dtype=np.int64) for i, c in enumerate(cells)])
-        np.minimum.at(first, idx, t)
+    for c, t in zip(cells, times, strict=True):
+        # one time per assignment, so repeated cells are harmless
+        first[c] = np.minimum(first[c], t)
     return first
 
 
