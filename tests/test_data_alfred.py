@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from liam_hf.processing.processing_liam import OBJECT_TO_ID
 
-from liam_hf.data.alfred import FEATURES, AlfredFormatError, load_alfred
+from liam_hf.data.alfred import FEATURES, AlfredFormatError, SkipReport, load_alfred
 
 REAL = Path("/work/shared/alfred")
 needs_real = pytest.mark.skipif(
@@ -240,6 +240,7 @@ def _edit_json(f: Path, fn) -> None:
         ("unknown_action", "plan.low_actions[1].discrete_action.action"),
         ("missing_frame", "images[4].image_name"),
         ("empty_goal", "turk_annotations.anns[0].task_desc"),
+        ("missing_plan", "plan"),
     ],
 )
 def test_bad_input_names_file_and_field(tmp_path: Path, kind: str, field: str) -> None:
@@ -255,6 +256,8 @@ def test_bad_input_names_file_and_field(tmp_path: Path, kind: str, field: str) -
         _edit_json(f, lambda d: d["plan"]["low_actions"][1]["discrete_action"].update(action="Teleport_99"))
     elif kind == "missing_frame":
         (bad / "raw_images" / "000000004.jpg").unlink()
+    elif kind == "missing_plan":
+        _edit_json(f, lambda d: d.pop("plan"))
     elif kind == "empty_goal":
         _edit_json(f, lambda d: d["turk_annotations"]["anns"][0].update(task_desc="  "))
     with pytest.raises(AlfredFormatError) as err:
@@ -266,8 +269,12 @@ def test_bad_input_names_file_and_field(tmp_path: Path, kind: str, field: str) -
         tmp_path, "valid_seen", skip_invalid=True, report_path=report, cache_dir=str(tmp_path / "c2")
     )
     assert len(ds) == 2 and set(ds["task_id"]) == {good.name}
-    skipped = json.loads(report.read_text())["skipped"]
+    skipped = SkipReport.read(report).skipped
     assert len(skipped) == 1 and skipped[0]["file"] == str(f) and skipped[0]["field"] == field
+    # streaming: the same trial is skipped (and reported) while iterating
+    stream = load_alfred(tmp_path, "valid_seen", streaming=True, skip_invalid=True, report_path=report)
+    assert {r["task_id"] for r in stream} == {good.name}
+    assert [e["file"] for e in SkipReport.read(report).skipped] == [str(f)]
 
 
 def test_unknown_object_class_error_or_no_object(tmp_path: Path) -> None:
@@ -286,7 +293,7 @@ def test_unknown_object_class_error_or_no_object(tmp_path: Path) -> None:
         cache_dir=str(tmp_path / "c2"),
     )
     assert ds[0]["objects"] == [None, None]
-    assert json.loads(report.read_text())["unknown_objects"] == {"Teapot": 1}
+    assert SkipReport.read(report).unknown_objects == {"Teapot": 1}
 
 
 def test_missing_source_or_split_is_a_clear_error(tiny: Path) -> None:

@@ -90,6 +90,29 @@ class SkipReport:
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)
 
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> SkipReport:
+        """Aggregate a report file written by ``load_alfred(..., report_path=...)`` (JSON lines)."""
+        report = cls()
+        for line in Path(path).read_text(encoding="utf-8").splitlines():
+            if not line.strip():
+                continue
+            entry = json.loads(line)
+            if entry.pop("kind") == "skipped":
+                report.skipped.append(entry)
+            else:
+                report.unknown_objects[entry["class"]] = (
+                    report.unknown_objects.get(entry["class"], 0) + entry["count"]
+                )
+        return report
+
+
+def _append_lines(path: str, entries: list[dict[str, Any]]) -> None:
+    """Append JSON lines (one write; O_APPEND keeps lines of concurrent DataLoader workers whole)."""
+    if entries:
+        with open(path, "a", encoding="utf-8") as fh:
+            fh.write("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
+
 
 # --- locating trials -----------------------------------------------------------------------------
 
@@ -355,7 +378,8 @@ def trial_rows(
     if not anns:
         raise AlfredFormatError(file, "turk_annotations.anns", "expected at least one annotation, got []")
 
-    planless = split in PLANLESS_SPLITS or "plan" not in data
+    # the leaderboard splits have no plan; a train / valid trial without one is an error (below)
+    planless = split in PLANLESS_SPLITS or (split not in SPLITS and "plan" not in data)
     actions: list[str] = []
     objects: list[str | None] = []
     high_idx: list[int] = []
@@ -450,6 +474,7 @@ def iter_raw_rows(
     """Rows of the given trial folders in order (the generator behind load_alfred and build_alfred)."""
     layouts = LayoutStore(layouts_dir)
     report = report if report is not None else SkipReport()
+    unknown_before = dict(report.unknown_objects)
     for trial_dir in trial_dirs:
         try:
             rows = trial_rows(
@@ -473,12 +498,18 @@ def iter_raw_rows(
             }
             report.skipped.append(entry)
             logger.warning("skipping invalid trial %s: %s", trial_dir, exc)
+            if report_path:
+                _append_lines(report_path, [{"kind": "skipped", **entry}])
             continue
         yield from rows
-    if report.unknown_objects:
-        logger.warning("unknown object classes mapped to NoObject: %s", report.unknown_objects)
-    if report_path:
-        Path(report_path).write_text(report.to_json(), encoding="utf-8")
+    if unknown_before != report.unknown_objects:
+        new = {k: v - unknown_before.get(k, 0) for k, v in report.unknown_objects.items()}
+        new = {k: v for k, v in new.items() if v}
+        logger.warning("unknown object classes mapped to NoObject: %s", new)
+        if report_path:
+            _append_lines(
+                report_path, [{"kind": "unknown_object", "class": k, "count": v} for k, v in new.items()]
+            )
 
 
 def _stamp(files: Sequence[Path]) -> str:
@@ -534,7 +565,7 @@ def load_alfred(
     ``datasets_scripts/build_alfred.py``, or a Hub dataset repo id. ``annotations="first"`` keeps one row per
     trial. ``layouts_dir`` defaults to ``layouts/`` beside ``json_2.1.0``. Bad trials raise AlfredFormatError
     (file + field + expectation); with ``skip_invalid`` they are skipped, logged, and listed in
-    ``report_path`` (JSON) when given. ``unknown_objects="no_object"`` maps classes outside the vocabulary to
+    ``report_path`` (JSON lines; read it with ``SkipReport.read``) when given. ``unknown_objects="no_object"`` maps classes outside the vocabulary to
     no object and counts them in the report instead of raising.
     """
     if annotations not in ("all", "first"):
@@ -555,6 +586,8 @@ def load_alfred(
             "unknown_objects": unknown_objects,
             "report_path": str(report_path) if report_path else None,
         }
+        if report_path:  # started afresh here, appended to by the generator (per shard when streaming)
+            Path(report_path).write_text("", encoding="utf-8")
         if streaming:
             return datasets.IterableDataset.from_generator(
                 iter_raw_rows, features=FEATURES, gen_kwargs=gen_kwargs, split=datasets.NamedSplit(split)
