@@ -211,8 +211,15 @@ class Painter:
     def tiles(self, corners: np.ndarray, tiles: list[tuple[tuple[int, int, int, int], Color]]) -> None:
         """Many quads sharing one corner array (the floor checker): one transform for all of them."""
         cam, px = self.to_camera(corners)
-        for idx, color in tiles:
-            self.polygon_cam(cam[list(idx)], px[list(idx)], color)
+        idx = np.array([t[0] for t in tiles])
+        front = cam[idx, 2] >= NEAR  # (n, 4)
+        lo, hi = px[idx].min(axis=1), px[idx].max(axis=1)
+        s = self.camera.size
+        on_screen = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < s) & (lo[:, 1] < s)
+        keep = front.any(axis=1) & (on_screen | ~front.all(axis=1))
+        for k in np.flatnonzero(keep):
+            quad = idx[k]
+            self.polygon_cam(cam[quad], px[quad], tiles[k][1])
 
 
 def projected_bbox(camera: Camera, box: Box) -> list[int] | None:

@@ -335,6 +335,7 @@ class FloorPlan:
     lamp_id: str | None
     lamp_pos: tuple[float, float, float] | None
     palette: dict[str, tuple[int, int, int]]
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # memoised goal states and plans
 
     def xz(self, i: int, j: int) -> tuple[float, float]:
         return (round(self.ox + GRID * i, 2), round(self.oz + GRID * j, 2))
@@ -534,8 +535,19 @@ def _first_blocked(fp: FloorPlan, i: int, j: int, r: int, limit: int = 6) -> tup
     return None
 
 
+def _target_key(t: Target) -> tuple:
+    return (t.kind, t.footprint, t.aim, t.parent, t.tall, t.facing)
+
+
 def _goal_states(fp: FloorPlan, t: Target) -> list[tuple[int, int, int]]:
     """Poses (i, j, r) from which the target is right in front, close enough to use."""
+    key = ("goals", _target_key(t))
+    if key not in fp.cache:
+        fp.cache[key] = _compute_goal_states(fp, t)
+    return fp.cache[key]
+
+
+def _compute_goal_states(fp: FloorPlan, t: Target) -> list[tuple[int, int, int]]:
     goals = []
     for i, j in sorted(fp.reachable):
         x, z = fp.xz(i, j)
@@ -579,6 +591,15 @@ def plan_navigation(
     Ties between shortest paths go to the action that leaves the agent facing the target most
     directly, so the expert turns toward what it sees and walks while the target is ahead.
     """
+    key = ("plan", start, _target_key(target))
+    if key not in fp.cache:
+        fp.cache[key] = _plan_navigation(fp, start, target)
+    return fp.cache[key]
+
+
+def _plan_navigation(
+    fp: FloorPlan, start: tuple[int, int, int], target: Target
+) -> tuple[list[str], tuple[int, int, int]] | None:
     goals = _goal_states(fp, target)
     if not goals:
         return None
