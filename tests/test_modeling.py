@@ -141,9 +141,8 @@ def test_attention_mask_follows_design_1_4():
         assert {steps[j] for j in (5, 6) if frame2[j]} == actions_seen_by_frame2
         frame0 = mask[2]
         assert not frame0[5:7].any() and not frame0[3:5].any() and not frame0[8:].any()  # no a_0, no future
-        assert torch.equal(mask[8], mask[3]) and torch.equal(
-            mask[6], mask[3]
-        )  # map / action of step 1 = frame 1
+        # the map and the action token of step 1 attend as frame 1 does
+        assert torch.equal(mask[8], mask[3]) and torch.equal(mask[6], mask[3])
 
 
 # --- causality (DESIGN 1.4 invariant) --------------------------------------------------------------------
@@ -356,9 +355,8 @@ def test_loss_terms_follow_design_1_5(model):
     target = torch.tensor([0.25, 0.5, 0.75, 1.0])
     torch.testing.assert_close(out.loss_progress, ((out.progress[0] - target) ** 2).mean())
     torch.testing.assert_close(out.loss, out.loss_action + 0.1 * out.loss_object + 0.1 * out.loss_progress)
-    torch.testing.assert_close(
-        out_all.loss_action, ce(out.action_logits[0, :3], labels[0, :3])
-    )  # -100 ignored
+    # -100 is ignored
+    torch.testing.assert_close(out_all.loss_action, ce(out.action_logits[0, :3], labels[0, :3]))
     every = make_model(object_loss_steps="all")
     with torch.no_grad():
         out = every(**ep, labels=labels, object_labels=objects)
@@ -493,3 +491,57 @@ def test_weights_of_another_architecture_are_a_clear_error(tmp_path):
 def test_unknown_pretrained_tag_lists_the_tags_without_downloading():
     with pytest.raises(ValueError, match="neither an existing file nor an open_clip pretrained tag.*laion2b"):
         LiamForActionPrediction.from_open_clip("ViT-B-32", pretrained="no-such-tag")
+
+
+def test_only_a_pretrained_tag_downloads_and_its_preprocessing_is_kept(tmp_path, monkeypatch):
+    import open_clip
+
+    path = tmp_path / "tag_weights.safetensors"
+    from safetensors.torch import save_file
+
+    save_file(_tiny_clip_weights(), str(path))
+    calls = []
+    tag_cfg = {"hf_hub": "org/repo/", "mean": (0.0, 0.0, 0.0), "std": (1.0, 1.0, 1.0), "quick_gelu": False}
+    monkeypatch.setattr(
+        open_clip, "get_pretrained_cfg", lambda name, tag: tag_cfg if tag == "some_tag" else {}
+    )
+    monkeypatch.setattr(open_clip, "download_pretrained", lambda cfg, **kw: calls.append(cfg) or str(path))
+    kwargs = {
+        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
+        "hidden_size": 32,
+        "num_attention_heads": 4,
+    }
+    LiamForActionPrediction.from_open_clip("tiny", **copy.deepcopy(kwargs))
+    assert calls == []  # no tag: nothing downloads
+    model = LiamForActionPrediction.from_open_clip("tiny", pretrained="some_tag", **kwargs)
+    assert len(calls) == 1
+    assert model.config.image_mean == [0.0] * 3 and model.config.image_std == [1.0] * 3
+    assert model.config.clip_pretrained == "some_tag"
+    weights = _tiny_clip_weights()
+    assert all(torch.equal(model.clip.state_dict()[k], v) for k, v in weights.items())
+
+
+def test_bf16_autocast_runs_forward_and_backward():
+    model = make_model().train()
+    ep = episode(batch=2, steps=3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(**ep, labels=ep["action_ids"])
+    out.loss.backward()
+    assert torch.isfinite(out.loss) and model.action_head.weight.grad is not None
+
+
+@pytest.mark.parametrize("name", ["RN50", "MobileCLIP2-S0"])
+def test_open_clip_backbones_survive_save_and_load(name, tmp_path):
+    torch.manual_seed(0)
+    model = LiamForActionPrediction.from_open_clip(name, hidden_size=64, num_attention_heads=4).eval()
+    size = model.config.image_size
+    inputs = {
+        "input_ids": text_rows(1, [2]),
+        "pixel_values": torch.randn(1, 2, 3, size, size),
+        "action_ids": torch.tensor([[4, 12]]),
+        "maps": torch.rand(1, 2, 4, 60, 60),
+    }
+    model.save_pretrained(tmp_path)
+    loaded = LiamForActionPrediction.from_pretrained(tmp_path).eval()
+    for a, b in zip(outputs(model, **inputs), outputs(loaded, **inputs)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
