@@ -96,6 +96,21 @@ def test_cache_holds_each_rows_features(rows, processor, tmp_path: Path, granula
     assert info["processor"]["image_size"] == 32
 
 
+def test_lookup_batch_pads_text_and_cuts_frames(rows, processor, tmp_path: Path) -> None:
+    enc = FakeEncoder()
+    lookup = FeatureLookup(
+        load_feature_cache(build_feature_cache(rows, enc, processor, tmp_path / "c"), enc.clip_fingerprint())
+    )
+    with_frames = [r for r in rows if r["frames"]]
+    batch = lookup.batch(with_frames, [3, 5])
+    assert batch["image_embeds"].shape == (2, 5, DIM) and batch["image_embeds"][0, 3:].abs().sum() == 0
+    m = [len(lookup(r)["text_embeds"]) for r in with_frames]
+    assert batch["text_embeds"].shape == (2, max(m), DIM)
+    assert batch["text_attention_mask"].sum(1).tolist() == m
+    with pytest.raises(ValueError, match="frame embeddings"):
+        lookup.batch(list(rows), [2, 2, 2])
+
+
 def test_other_backbone_is_refused_naming_both(rows, processor, tmp_path: Path) -> None:
     enc, other = FakeEncoder(0), FakeEncoder(1)
     out = build_feature_cache(rows, enc, processor, tmp_path / "cache")

@@ -20,7 +20,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -292,3 +292,40 @@ class FeatureLookup:
             "text_embeds": np.asarray(item["text_embeds"], np.float32),
             "image_embeds": np.asarray(item["image_embeds"], np.float32),
         }
+
+    def batch(
+        self,
+        rows: Sequence[Mapping[str, Any]],
+        lengths: Sequence[int] | None = None,
+        *,
+        images: bool = True,
+        text: bool = True,
+    ) -> dict[str, Any]:
+        """Model inputs for a batch from the cache: ``text_embeds`` (B, m, D) + ``text_attention_mask`` (B, m),
+        and ``image_embeds`` (B, T, D) cut to ``lengths`` (default: each row's cached frames), zero-padded."""
+        import torch
+
+        items = [self(r) for r in rows]
+        out: dict[str, Any] = {}
+        if text:
+            m = max((len(it["text_embeds"]) for it in items), default=0)
+            dim = items[0]["text_embeds"].shape[1] if items else 0
+            embeds = np.zeros((len(items), m, dim), np.float32)
+            mask = np.zeros((len(items), m), np.int64)
+            for i, it in enumerate(items):
+                embeds[i, : len(it["text_embeds"])] = it["text_embeds"]
+                mask[i, : len(it["text_embeds"])] = 1
+            out["text_embeds"], out["text_attention_mask"] = torch.from_numpy(embeds), torch.from_numpy(mask)
+        if images:
+            lengths = [len(it["image_embeds"]) for it in items] if lengths is None else list(lengths)
+            dim = items[0]["image_embeds"].shape[1] if items else 0
+            embeds = np.zeros((len(items), max(lengths, default=0), dim), np.float32)
+            for i, (it, n) in enumerate(zip(items, lengths, strict=True)):
+                if len(it["image_embeds"]) < n:
+                    raise ValueError(
+                        f"feature cache has {len(it['image_embeds'])} frame embeddings for {self.key(rows[i])}, "
+                        f"{n} steps were asked for (rows without frames need use_images=False)"
+                    )
+                embeds[i, :n] = it["image_embeds"][:n]
+            out["image_embeds"] = torch.from_numpy(embeds)
+        return out
