@@ -151,3 +151,32 @@ def test_data_code_does_not_import_model_code() -> None:
                 assert "modeling" not in (node.module or ""), (name, node.module)
             elif isinstance(node, ast.Import):
                 assert not any("modeling" in a.name for a in node.names), name
+
+
+def test_with_a_tiny_liam_backbone(rows, tmp_path: Path, tiny_clip_config: dict) -> None:
+    """A real (tiny, random) LIAM backbone through the duck-typed interface; another seed is refused."""
+    from liam_hf.modeling.configuration_liam import LiamConfig
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction
+
+    config = LiamConfig(
+        clip_model_name="tiny",
+        clip_model_config=tiny_clip_config,
+        hidden_size=32,
+        num_attention_heads=4,
+        intermediate_size=64,
+        language_granularity="sentence",
+    )
+    torch.manual_seed(0)
+    model = LiamForActionPrediction(config).eval()
+    proc = LiamProcessor.from_config(config)
+    out = build_feature_cache(rows, model, proc, tmp_path / "cache", batch_size=8)
+    got = FeatureLookup(load_feature_cache(out, model.clip_fingerprint(), granularity="sentence"))(rows[0])
+    with torch.no_grad():
+        ids = proc.tokenize_instruction([rows[0]["goal"], *rows[0]["instructions"]], "sentence")
+        np.testing.assert_allclose(got["text_embeds"], model.get_text_features(ids).numpy(), atol=1e-5)
+        pix = proc.preprocess_images(rows[0]["frames"])
+        np.testing.assert_allclose(got["image_embeds"], model.get_image_features(pix).numpy(), atol=1e-5)
+    torch.manual_seed(1)
+    other = LiamForActionPrediction(config)
+    with pytest.raises(FeatureCacheMismatchError, match=other.clip_fingerprint()):
+        load_feature_cache(out, other.clip_fingerprint())
