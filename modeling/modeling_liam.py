@@ -507,7 +507,7 @@ class LiamPreTrainedModel(PreTrainedModel):
         elif isinstance(module, nn.LayerNorm):
             init.ones_(module.weight)
             init.zeros_(module.bias)
-        if isinstance(module, LiamForActionPrediction):
+        if isinstance(module, LiamForActionPrediction) and module.frame_placeholder is not None:
             init.normal_(module.frame_placeholder, mean=0.0, std=std)
         if isinstance(module, LiamForContrastivePretraining):
             init.constant_(module.temperature, self.config.temperature_init)
@@ -707,7 +707,8 @@ class LiamForActionPrediction(LiamPreTrainedModel):
         self.clip = build_open_clip_model(config.clip_model_config)
         self.language_adapter = LiamAdapter(d, config)
         self.frame_adapter = LiamAdapter(d, config)
-        self.frame_placeholder = nn.Parameter(torch.zeros(d))
+        # use_images=False: one learned frame feature (CLIP space) stands in for every frame
+        self.frame_placeholder = nn.Parameter(torch.zeros(d)) if not config.use_images else None
         self.action_embeddings = nn.Embedding(config.num_actions, h)
         self.map_encoder = LiamMapEncoder(config) if config.use_map else None
         self.token_type_embeddings = nn.Embedding(4, h)
@@ -1194,6 +1195,20 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         self.action_embeddings = nn.Embedding(config.num_actions, config.hidden_size)
         self.temperature = nn.Parameter(torch.tensor(float(config.temperature_init)))
         self.post_init()
+        self._apply_stage()
+
+    def _apply_stage(self) -> None:
+        """Stage 1 trains the image tower, the fusion and the action embedding (DESIGN 5.1): the text tower
+        and CLIP's logit scale get no gradient there, so they are frozen (which also keeps DDP from waiting
+        for their gradients). Stage 2 trains both towers."""
+        image_action = self.config.pretraining_stage == "image-action"
+        for name, param in self.clip.named_parameters():
+            if not name.startswith("visual."):
+                param.requires_grad_(not image_action)
+
+    def _after_load(self) -> None:
+        super()._after_load()
+        self._apply_stage()
 
     def clamp_temperature(self) -> None:
         """Clamp the image-action temperature to [temperature_min, temperature_max]; call after optimizer.step."""

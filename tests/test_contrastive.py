@@ -163,6 +163,17 @@ def test_pretraining_trains_the_towers():
     assert model.action_embeddings.weight.grad is not None and model.temperature.grad is not None
 
 
+def test_stage1_trains_the_image_tower_fusion_and_action_embedding_only():
+    model = make_model().train()
+    out = model(pixel_values=torch.randn(2, 3, 3, 32, 32), action_ids=torch.tensor([[2, 4, 12], [3, 5, 12]]))
+    out.loss.backward()
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    # every trainable parameter gets a gradient (what DDP needs), the text tower is frozen
+    assert trainable == {n for n, p in model.named_parameters() if p.grad is not None}
+    assert "clip.visual.conv1.weight" in trainable and "fusion.conv.weight" in trainable
+    assert not any(n.startswith("clip.") and not n.startswith("clip.visual.") for n in trainable)
+
+
 def test_bad_pretraining_inputs_are_clear_errors():
     model = make_model(pretraining_stage="triple")
     with pytest.raises(

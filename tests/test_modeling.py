@@ -307,8 +307,11 @@ def test_clip_is_frozen_and_stays_in_eval_mode(model):
     try:
         assert not model.clip.training and model.layers[0].training
         assert not any(p.requires_grad for p in model.clip.parameters())
-        model(**ep, labels=ep["action_ids"]).loss.backward()
+        model(**ep, labels=ep["action_ids"], object_labels=torch.zeros_like(ep["action_ids"])).loss.backward()
         assert model.frame_adapter.shortcut.weight.grad is not None
+        # every trainable parameter gets a gradient (what DDP needs)
+        trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+        assert trainable == {n for n, p in model.named_parameters() if p.grad is not None}
     finally:
         model.zero_grad(set_to_none=True)
         model.eval()
