@@ -479,12 +479,26 @@ class LiamProcessor(ProcessorMixin):
             raise TypeError(
                 f"{where} must be a list of frames (or a (N, H, W, 3) uint8 array), got {_describe(frames)}"
             )
-        transform = self.image_transform
-        tensors = [transform(self._to_pil(f, f"{where}[{i}]")) for i, f in enumerate(frames)]
-        if not tensors:
+        pils = [self._to_pil(f, f"{where}[{i}]") for i, f in enumerate(frames)]
+        if not pils:
             size = self.image_size if isinstance(self.image_size, list) else [self.image_size] * 2
             return torch.zeros((0, 3, *size), dtype=torch.float32)
-        return torch.stack(tensors).to(torch.float32)
+        transform = self.image_transform
+        steps = list(getattr(transform, "transforms", []))
+        if [type(step).__name__ for step in steps[-2:]] == ["MaybeToTensor", "Normalize"]:
+            # Fast path, same arithmetic as open_clip's ToTensor + Normalize but on the whole batch at once:
+            # the PIL steps (resize, crop, RGB) per frame, then uint8 -> float / 255, (x - mean) / std.
+            pil_steps = steps[:-2]
+            arrays = []
+            for img in pils:
+                for step in pil_steps:
+                    img = step(img)
+                arrays.append(np.asarray(img, dtype=np.uint8))
+            x = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).to(torch.float32).div(255)
+            mean = torch.as_tensor(steps[-1].mean, dtype=torch.float32)[None, :, None, None]
+            std = torch.as_tensor(steps[-1].std, dtype=torch.float32)[None, :, None, None]
+            return x.sub_(mean).div_(std).contiguous()
+        return torch.stack([transform(img) for img in pils]).to(torch.float32)
 
     # -- actions, objects, maps -------------------------------------------------------------------
 

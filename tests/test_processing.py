@@ -205,6 +205,14 @@ def test_images_are_clip_preprocessed(name, pretrained, size, resample):
         assert proc.image_mean == [0.0, 0.0, 0.0] and proc.image_std == [1.0, 1.0, 1.0]
 
 
+def test_images_equal_open_clip_preprocess_exactly(processor):
+    """The batched fast path gives exactly what open_clip's own transform gives frame by frame."""
+    reference = open_clip.image_transform(224, is_train=False)
+    frames = [Image.fromarray(_frame(300, 300, 5)), Image.fromarray(_frame(240, 320, 6)).convert("L")]
+    expected = torch.stack([reference(f) for f in frames])
+    assert torch.equal(processor.preprocess_images(frames), expected)
+
+
 def test_image_settings_follow_the_open_clip_config():
     cfg = open_clip.get_model_config("ViT-B-32")
     cfg["vision_cfg"]["image_size"] = 64
