@@ -336,8 +336,8 @@ def test_real_tests_splits_load(split: str, rows: int) -> None:
 
 
 @needs_real
-@pytest.mark.slow
 def test_real_train_split() -> None:
+    """21,025 rows; about 7-17 s on these 2 CPUs without the datasets cache (< 1 s with it)."""
     ds = load_alfred(REAL, "train")
     assert len(ds) == 21025
     _check_plan_rows(ds)
