@@ -71,13 +71,18 @@ def test_every_shipped_config_loads():
 
     files = sorted(Path(__file__).resolve().parents[1].glob("configs/*.yaml"))
     assert files, "configs/ is empty"
+    prefixes = {"pretrain_": "train", "train_": "train", "evaluate": "evaluate", "predict": "predict",
+                "push": "push", "demo": "demo"}
     for f in files:
-        if f.name.startswith("_"):
+        command = next((c for p, c in prefixes.items() if f.name.startswith(p)), None)
+        if command is None:
+            assert f.name.startswith("_"), f"{f.name}: unknown config kind"
             continue
-        data = read_config_file(f)
-        command = data.get("stage", "train")
-        cls = CONFIG_CLASSES["train" if command in ("train", "image-action", "triple") else command]
-        load_config(cls, f)
+        cfg = load_config(CONFIG_CLASSES[command], f)
+        if f.name.startswith("pretrain_"):
+            assert cfg.stage in ("image-action", "triple")
+        elif f.name.startswith("train_"):
+            assert cfg.stage == "train"
 
 
 # --- checkpoints ---------------------------------------------------------------------------------------
@@ -157,3 +162,168 @@ def test_saved_config_round_trips(tmp_path):
     save_config(cfg, tmp_path / "c.json")
     back = load_config(TrainConfig, overrides=json.loads((tmp_path / "c.json").read_text()))
     assert back == cfg
+
+
+# --- the stages on synthetic data ------------------------------------------------------------------------
+
+import torch  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
+from training_utils import REAL_ALFRED, read_log, synthetic_root, tiny_train_config  # noqa: E402
+
+from liam_hf.training.trainer import DataError, build_model, train  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def synth(tmp_path_factory):
+    return synthetic_root(tmp_path_factory)
+
+
+def _weights(folder):
+    return load_file(str(folder / "model.safetensors"))
+
+
+def test_loss_normalisation_matches_the_model(synth, tmp_path):
+    """The global-batch normalised loss of the loop equals the model's own loss on one batch."""
+    from liam_hf.training.collators import EpisodeCollator
+    from liam_hf.training.trainer import _global_counts, action_loss_sums, combine_losses, load_rows
+
+    cfg = tiny_train_config(synth, tmp_path)
+    model, processor = build_model(cfg)
+    model.eval()
+    rows = load_rows(str(synth), "train", max_episodes=3)
+    batch = EpisodeCollator(processor, map_object_classes=(), max_frames=8)([rows[i] for i in range(3)])
+
+    class _Acc:  # a one-process stand-in for the accelerator's reduce
+        device = torch.device("cpu")
+
+        @staticmethod
+        def reduce(x, reduction="sum"):
+            return x
+
+    with torch.no_grad():
+        out = model(**batch)
+        ours = combine_losses(action_loss_sums(out, batch, model.config), _global_counts([batch], model.config,
+                                                                                         _Acc), model.config)
+    assert ours.item() == pytest.approx(out.loss.item(), rel=1e-5)
+
+
+def test_resume_continues_exactly(synth, tmp_path):
+    """Stopped at step 2 and resumed == uninterrupted (dropout on, 2 accumulation steps)."""
+    base = dict(max_steps=4, save_steps=2, gradient_accumulation_steps=2, batch_size=2, learning_rate=1e-3,
+                model={"use_map": False})
+    full = train(tiny_train_config(synth, tmp_path / "full", **base))
+    part = tmp_path / "part"
+    train(tiny_train_config(synth, part, stop_after_steps=2, **base))
+    assert latest_checkpoint(part).name == "checkpoint-2"
+    assert not (part / "model.safetensors").exists()  # interrupted: no final model yet
+    resumed = train(tiny_train_config(synth, part, resume="latest", **base))
+    a, b, mid = _weights(full), _weights(resumed), load_file(str(part / "checkpoint-2" / "model.safetensors"))
+    assert set(a) == set(b)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(b[k], mid[k]) for k in mid)  # the resumed run did train
+    assert [r["loss"] for r in read_log(full)] == [r["loss"] for r in read_log(part)]
+
+
+def test_three_stages_chain_and_loss_falls(synth, tmp_path):
+    """image-action -> triple -> train: the loss falls in each stage; from_pretrained(output) works."""
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+
+    ia = train(tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=16,
+                                 learning_rate=2e-3))
+    tri = train(tiny_train_config(synth, tmp_path / "tri", stage="triple", batch_size=3, max_steps=16,
+                                  learning_rate=2e-3, init_from=str(ia)))
+    e2e = train(tiny_train_config(synth, tmp_path / "e2e", stage="train", batch_size=4, max_steps=16,
+                                  learning_rate=3e-3, init_from=str(tri), model={"use_map": False}))
+    for folder in (ia, tri, e2e):
+        losses = [r["loss"] for r in read_log(folder)]
+        assert np.mean(losses[-4:]) < np.mean(losses[:4]), (folder.name, losses)
+    assert isinstance(LiamForContrastivePretraining.from_pretrained(tri), LiamForContrastivePretraining)
+    model = LiamForActionPrediction.from_pretrained(e2e)
+    assert model.config.use_map is False
+    assert (e2e / "processor_config.json").exists() and (e2e / "training_config.json").exists()
+    assert "t2i_accuracy" in read_log(tri)[0] and "i2a_accuracy" in read_log(ia)[0]
+
+
+def test_pretraining_beats_zero_shot_matching(synth, tmp_path):
+    """Table 1's I2A matching accuracy after image-action pre-training exceeds the untrained model's."""
+    from liam_hf.evaluation.evaluate import matching_accuracies
+    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
+    from liam_hf.training.trainer import load_rows
+
+    cfg = tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=30,
+                            learning_rate=2e-3)
+    torch.manual_seed(cfg.seed)
+    zero, processor = build_model(cfg)
+    rows = load_rows(str(synth), "train", annotations="first")
+    before = matching_accuracies(zero, processor, rows, pairs_per_batch=64)
+    trained = LiamForContrastivePretraining.from_pretrained(train(cfg))
+    after = matching_accuracies(trained, processor, rows, pairs_per_batch=64)
+    assert after["i2a_accuracy"] > before["i2a_accuracy"] + 0.1, (before, after)
+
+
+import numpy as np  # noqa: E402
+
+
+def test_use_images_false_on_real_alfred_annotations(tmp_path):
+    """No pixels: train on a few real valid_seen annotations with maps from the real layouts."""
+    if not (REAL_ALFRED / "json_2.1.0").is_dir():
+        pytest.skip("real ALFRED annotations not available")
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction
+
+    out = train(tiny_train_config(REAL_ALFRED, tmp_path / "real", train_split="valid_seen", max_episodes=4,
+                                  max_steps=2, batch_size=2, model={"use_images": False}))
+    assert LiamForActionPrediction.from_pretrained(out).config.use_images is False
+    assert len(read_log(out)) == 2
+
+
+# --- bad input: clear errors before any step ---------------------------------------------------------------
+
+
+def _nothing_trained(out):
+    return not (out / "train_log.jsonl").exists() and not list_checkpoints(out)
+
+
+def test_dataset_without_actions_is_refused(tmp_path):
+    if not (REAL_ALFRED / "json_2.1.0").is_dir():
+        pytest.skip("real ALFRED annotations not available")
+    out = tmp_path / "x"
+    with pytest.raises(DataError, match="no actions"):
+        train(tiny_train_config(REAL_ALFRED, out, train_split="tests_seen", max_episodes=2,
+                                model={"use_images": False}))
+    assert _nothing_trained(out)
+
+
+def test_empty_dataset_is_refused(synth, tmp_path):
+    import shutil
+
+    root = tmp_path / "empty"
+    shutil.copytree(synth / "layouts", root / "layouts")
+    (root / "json_2.1.0" / "train").mkdir(parents=True)
+    out = tmp_path / "x"
+    with pytest.raises((DataError, ValueError, FileNotFoundError), match="(?i)empty|no trials|no episodes"):
+        train(tiny_train_config(root, out))
+    assert _nothing_trained(out)
+
+
+def test_frames_required_unless_use_images_false(tmp_path):
+    if not (REAL_ALFRED / "json_2.1.0").is_dir():
+        pytest.skip("real ALFRED annotations not available")
+    with pytest.raises(DataError, match="use_images=false"):
+        train(tiny_train_config(REAL_ALFRED, tmp_path / "x", train_split="valid_seen", max_episodes=2))
+
+
+def test_checkpoint_of_another_model_is_refused(synth, tmp_path):
+    out = tmp_path / "run"
+    train(tiny_train_config(synth, out, max_steps=2, stop_after_steps=1, model={"use_map": False}))
+    with pytest.raises(CheckpointError, match="hidden_size"):
+        train(tiny_train_config(synth, out, max_steps=2, resume="latest",
+                                model={"use_map": False, "hidden_size": 64}))
+    # a folder that is not a LIAM model
+    other = tmp_path / "bert"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"model_type": "bert", "architectures": ["BertModel"]}))
+    with pytest.raises(CheckpointError, match="not a LIAM model"):
+        train(tiny_train_config(synth, tmp_path / "y", init_from=str(other)))
+    with pytest.raises(CheckpointError, match="not a complete liam checkpoint"):
+        train(tiny_train_config(synth, tmp_path / "z", resume=str(other)))
+    assert _nothing_trained(tmp_path / "y") and _nothing_trained(tmp_path / "z")

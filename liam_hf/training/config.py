@@ -163,6 +163,9 @@ class DemoConfig:
     seed: int = _help("seed for data and training", default=0)
     pretrain_steps: int = _help("optimisation steps per pre-training stage", default=60)
     train_steps: int = _help("end-to-end optimisation steps", default=300)
+    train_batch_size: int = _help("end-to-end episodes per batch", default=8)
+    train_learning_rate: float = _help("end-to-end peak learning rate (cosine to a tenth)", default=1e-3)
+    use_map: bool = _help("give the end-to-end model the semantic maps", default=True)
     mixed_precision: Literal["no", "bf16", "fp16"] = _help("autocast precision", default="bf16")
     progress_bar: bool = _help("show progress bars", default=True)
 

@@ -13,8 +13,9 @@ accumulation steps give the same gradient. A contrastive loss is not a sum over 
 the batch), so in pre-training the unit is one contrastive batch of `batch_size`, and a global step averages
 the `world_size * A` batch losses: 2 processes equal 1 process with twice the accumulation steps.
 
-Dropout and other randomness are reseeded at every step from (seed, step, rank), so a resumed run replays
-exactly; RNG states are also saved by `save_state`.
+Dropout is reseeded before every micro-batch from (seed, step, global micro-batch index), so a micro-batch
+gets the same randomness whatever the process layout and a resumed run replays exactly; the RNG states are
+saved by `save_state` too.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from liam_hf.training.config import ConfigError, TrainConfig, config_to_dict, sa
 logger = logging.getLogger(__name__)
 
 TRAINING_CONFIG_FILE = "training_config.json"
+LOG_FILE = "train_log.jsonl"  # one JSON line per optimisation step (loss, lr, accuracies, throughput)
 INTERACTION_IDS = (5, 11)  # inclusive range of the interaction action ids (DESIGN 6.1)
 
 
@@ -127,7 +129,12 @@ def load_rows(source: str | None, split: str, *, annotations: str = "all", strea
 
     if not source:
         raise ConfigError("data_source is not set (an ALFRED json_2.1.0 folder, Parquet folder or Hub id)")
-    rows = load_alfred(source, split, streaming=streaming, annotations=annotations)
+    try:
+        rows = load_alfred(source, split, streaming=streaming, annotations=annotations)
+    except ValueError as exc:
+        if "corresponds to no data" in str(exc):  # datasets' words for a generator that yields no row
+            raise DataError(f"{source} split {split!r} is empty: no episodes") from exc
+        raise
     rows = rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
     if max_episodes is not None:
         rows = rows.take(max_episodes) if streaming else rows.select(range(min(max_episodes, len(rows))))
@@ -305,12 +312,15 @@ def combine_losses(sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor
 def make_accelerator(cfg: TrainConfig) -> Any:
     """Accelerator for this machine: CPU ranks under torchrun use gloo (accelerate needs cpu=True for that)."""
     from accelerate import Accelerator
-    from accelerate.utils import ProjectConfiguration
+    from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
 
     on_cpu = not torch.cuda.is_available()
     project = ProjectConfiguration(project_dir=cfg.output_dir, logging_dir=str(Path(cfg.output_dir) / "logs"))
+    # some parameters take no part in a given configuration (the no-pixels placeholder when frames are
+    # given, ...): DDP must not wait for their gradients
+    ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
     return Accelerator(mixed_precision=cfg.mixed_precision, cpu=on_cpu, project_config=project,
-                       log_with=None if cfg.log_with == "none" else cfg.log_with)
+                       log_with=None if cfg.log_with == "none" else cfg.log_with, kwargs_handlers=[ddp])
 
 
 def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
@@ -349,12 +359,13 @@ def train(cfg: TrainConfig) -> Path:
         cfg = cfg.resolved()
     out = Path(cfg.output_dir)
     resume_dir = _resolve_resume(cfg)
-    rows = load_rows(cfg.data_source, cfg.train_split, annotations=cfg.annotations, streaming=cfg.streaming,
-                     max_episodes=cfg.max_episodes)
+    accelerator = make_accelerator(cfg)
+    with accelerator.main_process_first():  # the first process fills the datasets cache, the others read it
+        rows = load_rows(cfg.data_source, cfg.train_split, annotations=cfg.annotations, streaming=cfg.streaming,
+                         max_episodes=cfg.max_episodes)
     where = f"{cfg.data_source} split {cfg.train_split!r}"
     check_rows(rows, cfg, where)
 
-    accelerator = make_accelerator(cfg)
     rank, world = accelerator.process_index, accelerator.num_processes
     torch.manual_seed(cfg.seed)
     model, processor = build_model(cfg)
@@ -430,6 +441,10 @@ def train(cfg: TrainConfig) -> Path:
     bar = tqdm(total=total_steps, initial=start_step, disable=not (is_main and cfg.progress_bar),
                desc=f"{cfg.stage}", unit="step", dynamic_ncols=True)
     model.train()
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if start_step == 0 and (out / LOG_FILE).exists():
+            (out / LOG_FILE).unlink()
     t_last, samples_since = time.perf_counter(), 0
     step = start_step
     saved_at = -1
@@ -444,7 +459,6 @@ def train(cfg: TrainConfig) -> Path:
                          keep=cfg.save_total_limit)
 
     while step < end_step:
-        torch.manual_seed(cfg.seed * 1_000_003 + step * 1009 + rank)
         micro = [_to_device(next(batches), device) for _ in range(accum)]
         log: dict[str, float] = {}
         if cfg.stage == "train":
@@ -453,6 +467,7 @@ def train(cfg: TrainConfig) -> Path:
             for i, batch in enumerate(micro):
                 ctx = accelerator.no_sync(model) if i < accum - 1 else _nullcontext()
                 with ctx:
+                    _reseed(cfg.seed, step, rank * accum + i)
                     outputs = model(**batch)
                     sums = action_loss_sums(outputs, batch, config)
                     outputs_list.append(outputs)
@@ -470,6 +485,7 @@ def train(cfg: TrainConfig) -> Path:
             for i, batch in enumerate(micro):
                 ctx = accelerator.no_sync(model) if i < accum - 1 else _nullcontext()
                 with ctx:
+                    _reseed(cfg.seed, step, rank * accum + i)
                     outputs = model(**batch)
                     accelerator.backward(outputs.loss / accum)
                 losses.append(outputs.loss.detach().float())
@@ -506,6 +522,9 @@ def train(cfg: TrainConfig) -> Path:
         bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{log['lr']:.2e}",
                         **({"samples/s": f"{log['samples_per_s']:.1f}"} if "samples_per_s" in log else {}))
         bar.update(1)
+        if is_main:
+            with open(out / LOG_FILE, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"step": step, **log}) + "\n")
         if cfg.save_steps and step % cfg.save_steps == 0:
             save(step)
             saved_at = step
@@ -524,6 +543,12 @@ def train(cfg: TrainConfig) -> Path:
     accelerator.wait_for_everyone()
     accelerator.end_training()
     return out
+
+
+def _reseed(seed: int, step: int, micro_index: int) -> None:
+    """Seed dropout for micro-batch `micro_index` (global, over all processes) of step `step`: the same
+    micro-batch gets the same randomness whatever the process layout, and a resumed run replays exactly."""
+    torch.manual_seed((seed * 1_000_003 + step * 1009 + micro_index) % (2**63 - 1))
 
 
 class _nullcontext:

@@ -1,0 +1,17 @@
+# Shared settings of the contrastive pre-training stages (DESIGN 1.6, 1.7, 5.1).
+# data_source: a raw ALFRED json_2.1.0 folder WITH frames (raw_images/), or Parquet shards built by
+# datasets_scripts/build_alfred.py. The annotation-only copy in ../shared/alfred has no frames.
+data_source: data/alfred
+train_split: train
+annotations: all
+learning_rate: 5.0e-4
+weight_decay: 0.2
+min_learning_rate: 0.0
+warmup_steps: 100
+max_grad_norm: 1.0
+num_epochs: 10
+mixed_precision: bf16
+save_steps: 1000
+save_total_limit: 2
+logging_steps: 20
+num_workers: 4

@@ -1,0 +1,17 @@
+# Shared settings of end-to-end training (DESIGN 5.1): CLIP frozen, AdamW 1e-4 -> 1e-5 cosine,
+# 16 episodes per batch, 21 epochs.
+data_source: data/alfred
+train_split: train
+annotations: all
+learning_rate: 1.0e-4
+min_learning_rate: 1.0e-5
+weight_decay: 0.01
+batch_size: 16
+num_epochs: 21
+max_grad_norm: 1.0
+mixed_precision: bf16
+save_steps: 1000
+save_total_limit: 2
+logging_steps: 20
+num_workers: 4
+use_feature_cache: auto

@@ -1,0 +1,8 @@
+# liam evaluate on ALFRED's validation splits (one annotation per trial, DESIGN 5.3).
+data_source: data/alfred
+splits: [valid_seen, valid_unseen]
+train_split: train
+annotations: first
+baseline_orders: [1, 3, 5]
+batch_size: 8
+output_dir: outputs/eval

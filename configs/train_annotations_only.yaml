@@ -1,0 +1,11 @@
+# No pixels: train on the annotation-only ALFRED copy (../shared/alfred) with maps, frames replaced by
+# one learned vector (model.use_images=false).
+base: _base_train.yaml
+stage: train
+data_source: ../shared/alfred
+output_dir: outputs/train_annotations_only
+use_feature_cache: never
+model:
+  clip_model_name: ViT-B-32
+  use_images: false
+  use_map: true

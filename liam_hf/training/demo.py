@@ -1,0 +1,133 @@
+"""`liam demo`: the whole pipeline offline on synthetic mini-ALFRED with a small CLIP (DESIGN 5.2).
+
+Generates the data, measures zero-shot matching, runs image-action pre-training, triple pre-training
+(from stage 1) and end-to-end training (from stage 2, CLIP frozen), evaluates on valid_seen and
+valid_unseen against the action-history baselines, and prints the results table. Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from liam_hf.training.config import DemoConfig, EvalConfig, TrainConfig, load_config
+
+#: The demo's small CLIP (random init, trained by the two pre-training stages): 64 px frames, 4x4 patches.
+DEMO_CLIP: dict[str, Any] = {
+    "embed_dim": 64,
+    "vision_cfg": {"image_size": 64, "layers": 2, "width": 128, "patch_size": 16},
+    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 1},
+}
+
+DEMO_MODEL: dict[str, Any] = {
+    "clip_model_name": "demo-small",
+    "clip_model_config": DEMO_CLIP,
+    "hidden_size": 128,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 4,
+    "intermediate_size": 256,
+    "adapter_hidden_size": 64,
+    "max_position_embeddings": 512,
+    "language_granularity": "sentence",
+}
+
+
+def _stage_config(cfg: DemoConfig, stage: str, out: Path, data: Path, **values: Any) -> TrainConfig:
+    model = copy.deepcopy(DEMO_MODEL)
+    model.update(values.pop("model", {}))
+    base = {"stage": stage, "data_source": str(data), "output_dir": str(out), "model": model,
+            "seed": cfg.seed, "mixed_precision": cfg.mixed_precision, "progress_bar": cfg.progress_bar,
+            "save_steps": 0, "logging_steps": 10, "warmup_steps": 5}
+    base.update(values)
+    return load_config(TrainConfig, overrides=base)
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    """Run the demo; returns the results dict (also written to <out>/results/results.json)."""
+    import torch
+
+    from liam_hf.data.synthetic import generate_synthetic_alfred
+    from liam_hf.evaluation.evaluate import evaluate, matching_accuracies
+    from liam_hf.evaluation.report import results_table
+    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
+    from liam_hf.training.trainer import build_model, load_rows, train
+
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    data = out / "data"
+    timings: dict[str, float] = {}
+
+    def lap(name: str, start: float) -> None:
+        timings[name] = round(time.perf_counter() - start, 1)
+        print(f"[demo] {name}: {timings[name]:.1f} s", flush=True)
+
+    t = time.perf_counter()
+    if not (data / "json_2.1.0" / "train").is_dir():
+        generate_synthetic_alfred(data, num_train=cfg.num_train, num_valid=cfg.num_valid, seed=cfg.seed,
+                                  overwrite=True)
+    lap("synthetic data", t)
+
+    ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data,
+                           batch_size=64, max_steps=cfg.pretrain_steps, learning_rate=1e-3, weight_decay=0.2)
+    valid = load_rows(str(data), "valid_seen", annotations="first")
+
+    t = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    zero_model, processor = build_model(ia_cfg)
+    zero_model.config.pretraining_stage = "triple"
+    matching = {"zero-shot": matching_accuracies(zero_model, processor, valid)}
+    del zero_model
+    lap("zero-shot matching", t)
+
+    t = time.perf_counter()
+    ia = train(ia_cfg)
+    lap("pre-training, image-action", t)
+    t = time.perf_counter()
+    tri = train(_stage_config(cfg, "triple", out / "pretrain_triple", data, batch_size=3,
+                              max_steps=cfg.pretrain_steps, learning_rate=5e-4, weight_decay=0.2, max_frames=32,
+                              init_from=str(ia)))
+    lap("pre-training, triple", t)
+    t = time.perf_counter()
+    for name, path in (("image-action", ia), ("triple", tri)):
+        model = LiamForContrastivePretraining.from_pretrained(path)
+        if name == "image-action":
+            model.config.pretraining_stage = "image-action"
+        matching[name] = matching_accuracies(model, processor, valid)
+    lap("matching accuracies", t)
+
+    t = time.perf_counter()
+    e2e = train(_stage_config(cfg, "train", out / "train", data, batch_size=cfg.train_batch_size,
+                              max_steps=cfg.train_steps, learning_rate=cfg.train_learning_rate,
+                              min_learning_rate=cfg.train_learning_rate / 10, weight_decay=0.01,
+                              init_from=str(tri), model={"use_map": cfg.use_map}))
+    lap("end-to-end training", t)
+
+    t = time.perf_counter()
+    results = evaluate(load_config(EvalConfig, overrides={
+        "model_path": str(e2e), "data_source": str(data), "splits": ["valid_seen", "valid_unseen"],
+        "output_dir": str(out / "results"), "mixed_precision": cfg.mixed_precision}))
+    lap("evaluation", t)
+    beats = {}
+    for split in ("valid_seen", "valid_unseen"):
+        r = results[split]
+        beats[split] = all(r["accuracy"] > b["accuracy"] and r["macro_f1"] > b["macro_f1"]
+                           for b in r["baselines"].values())
+    summary = {"wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timings,
+               "matching_valid_seen": matching, "beats_every_baseline": beats}
+    (out / "results" / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    matching_md = ["", "Matching accuracy (%) on valid_seen (Table 1 protocol: I2A in batches of 64 pairs, T2I in "
+                   "batches of 3 episodes of at most 21 frames):", "", "| model | I2A | T2I |", "|---|---:|---:|"]
+    for name, m in matching.items():
+        t2i = f"{100 * m['t2i_accuracy']:.2f}" if "t2i_accuracy" in m else "-"
+        matching_md.append(f"| {name} | {100 * m['i2a_accuracy']:.2f} | {t2i} |")
+    table = results_table(results) + "\n".join(matching_md) + "\n"
+    (out / "results" / "results.md").write_text(table, encoding="utf-8")
+    print()
+    print(table)
+    print(f"beats every action-history baseline (accuracy and macro-F1): {json.dumps(beats)}")
+    print(f"demo wall time: {summary['wall_time_s']:.1f} s; outputs in {out}")
+    results["demo"] = summary
+    return results
