@@ -23,13 +23,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output root (gets json_2.1.0/ and layouts/)")
     p.add_argument("--num-train", type=int, default=160, help="train trials (default %(default)s)")
-    p.add_argument("--num-valid", type=int, default=20,
-                   help="trials in each of valid_seen and valid_unseen (default %(default)s)")
+    p.add_argument(
+        "--num-valid",
+        type=int,
+        default=20,
+        help="trials in each of valid_seen and valid_unseen (default %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-floor-plans", type=int, default=12, help="floor plans of train and valid_seen")
     p.add_argument("--num-unseen-floor-plans", type=int, default=4, help="floor plans of valid_unseen only")
     p.add_argument("--annotations-per-trial", type=int, default=3)
-    p.add_argument("--no-render", dest="render", action="store_false", help="write annotations without frames")
+    p.add_argument(
+        "--no-render", dest="render", action="store_false", help="write annotations without frames"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace json_2.1.0/ and layouts/ under --out")
     return p.parse_args(argv)
 

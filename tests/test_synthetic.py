@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from liam_hf.processing.processing_liam import ACTIONS, API_TO_DISCRETE, INTERACTION_ACTIONS, OBJECT_TO_ID
 from PIL import Image
 
 from liam_hf.data.synthetic import class_colors, generate_synthetic_alfred, tree_digest
-from liam_hf.processing.processing_liam import ACTIONS, API_TO_DISCRETE, INTERACTION_ACTIONS, OBJECT_TO_ID
 
 SPLITS = ("train", "valid_seen", "valid_unseen")
-SMALL = dict(num_train=6, num_valid=2, num_floor_plans=3, num_unseen_floor_plans=2)
+SMALL = {"num_train": 6, "num_valid": 2, "num_floor_plans": 3, "num_unseen_floor_plans": 2}
 OBJECT_ID = re.compile(r"^[A-Za-z]+\|[+-]?\d\d\.\d\d\|[+-]?\d\d\.\d\d\|[+-]?\d\d\.\d\d(\|[A-Za-z]+(_\d+)?)?$")
 TRIAL = re.compile(r"^trial_T\d{8}_\d{6}_\d{6}$")
 
@@ -49,8 +49,18 @@ def test_tree_matches_alfred_layout(synth: Path) -> None:
         assert obj == p["object_target"] + ("Sliced" if p["object_sliced"] else "")
         assert mrecep == "None"
         assert recep == (p["toggle_target"] if task == "look_at_obj_in_light" else p["parent_target"])
-        assert int(scene) == d["scene"]["scene_num"] >= 1000 and d["scene"]["floor_plan"] == f"FloorPlan{scene}"
-        assert set(d) == {"images", "pddl_params", "plan", "scene", "task_id", "task_type", "turk_annotations"}
+        assert (
+            int(scene) == d["scene"]["scene_num"] >= 1000 and d["scene"]["floor_plan"] == f"FloorPlan{scene}"
+        )
+        assert set(d) == {
+            "images",
+            "pddl_params",
+            "plan",
+            "scene",
+            "task_id",
+            "task_type",
+            "turk_annotations",
+        }
         init = d["scene"]["init_action"]
         assert init["action"] == "TeleportFull" and init["rotation"] in (0, 90, 180, 270)
         assert init["horizon"] == 30
@@ -172,7 +182,10 @@ def test_expert_stays_on_reachable_grid_and_faces_what_it_uses(synth: Path) -> N
             assert -30 <= hor <= 60
             if a["discrete_action"]["action"] == "PutObject":
                 moved.add(a["api_action"]["objectId"])
-            elif a["discrete_action"]["action"] in INTERACTION_ACTIONS and a["api_action"]["objectId"] not in moved:
+            elif (
+                a["discrete_action"]["action"] in INTERACTION_ACTIONS
+                and a["api_action"]["objectId"] not in moved
+            ):
                 oid = a["api_action"]["objectId"]
                 _, ox, _, oz = oid.split("|")[:4]
                 dx, dz = float(ox) - x, float(oz) - z
@@ -187,9 +200,11 @@ def test_frames_show_the_named_object_when_it_is_picked_up(synth: Path) -> None:
     for trial in _trials(synth):
         d = _load(trial)
         target = d["pddl_params"]["object_target"]
-        body, top = class_colors(target)
+        _, top = class_colors(target)
         for k, a in enumerate(d["plan"]["low_actions"]):
-            if a["discrete_action"]["action"] != "PickupObject" or not a["api_action"]["objectId"].startswith(target):
+            if a["discrete_action"]["action"] != "PickupObject" or not a["api_action"]["objectId"].startswith(
+                target
+            ):
                 continue
             frame = np.asarray(Image.open(trial / "raw_images" / d["images"][k]["image_name"]))
             x1, y1, x2, y2 = a["discrete_action"]["args"]["bbox"]
@@ -229,7 +244,9 @@ def test_cli_maps_options_and_refuses_to_overwrite(tmp_path: Path) -> None:
 
 
 def test_loads_through_the_reader_with_one_frame_per_step(synth: Path) -> None:
-    alfred = pytest.importorskip("liam_hf.data.alfred", reason="the ALFRED reader (liam_hf/data/alfred.py) is missing")
+    alfred = pytest.importorskip(
+        "liam_hf.data.alfred", reason="the ALFRED reader (liam_hf/data/alfred.py) is missing"
+    )
     for split in SPLITS:
         ds = alfred.load_alfred(synth / "json_2.1.0", split)
         assert len(ds) == 3 * len(_trials(synth, split))
@@ -239,3 +256,8 @@ def test_loads_through_the_reader_with_one_frame_per_step(synth: Path) -> None:
             assert row["goal"] and row["instructions"]
             acted = {o for a, o in zip(row["actions"], row["objects"]) if a in INTERACTION_ACTIONS}
             assert None not in acted
+    maps = pytest.importorskip("liam_hf.data.maps", reason="the map code (liam_hf/data/maps.py) is missing")
+    row = ds[0]
+    m = maps.semantic_maps(row)
+    assert m.shape == (len(row["actions"]), 4, 60, 60)
+    assert m[-1, 0].sum() > 0 and m[-1, 1].sum() > 0  # obstacles and explored floor from our layouts

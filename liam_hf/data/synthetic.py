@@ -34,7 +34,7 @@ import numpy as np
 from liam_hf.data.render import Box, Camera, Group, projected_bbox, render_frame
 from liam_hf.processing.processing_liam import OBJECT_TO_ID, OBJECTS
 
-__all__ = ["generate_synthetic_alfred", "TASK_TYPES", "FLOOR_PLAN_BASE"]
+__all__ = ["FLOOR_PLAN_BASE", "TASK_TYPES", "generate_synthetic_alfred"]
 
 GRID = 0.25
 AGENT_Y = 0.900998
@@ -455,7 +455,7 @@ def _place_furniture(rng: np.random.Generator, room: str, number: int) -> FloorP
         if not hosts:
             return None
         host = hosts[int(rng.integers(len(hosts)))]
-        sx0, sx1, sz0, sz1, sy = host.surface
+        sy = host.surface[4]
         lx, lz = _corner_spot(host)
         fp.lamp_host, fp.lamp_pos = host.oid, (lx, sy, lz)
         fp.lamp_id = _fmt_id("DeskLamp", lx, sy, lz)
@@ -509,7 +509,9 @@ def _box_target(fp: FloorPlan, rec: Receptacle) -> Target:
     else:
         aim_y = rec.surface[4]
     facing = _FACING.get(rec.front) if rec.kind in ("inside", "sink") else None
-    return Target("box", rec.footprint, ((x0 + x1) / 2, aim_y, (z0 + z1) / 2), rec.oid, rec.height > 1.2, facing)
+    return Target(
+        "box", rec.footprint, ((x0 + x1) / 2, aim_y, (z0 + z1) / 2), rec.oid, rec.height > 1.2, facing
+    )
 
 
 # The rotation that looks at a face: a face toward -z is seen facing +z (rotation 0), and so on.
@@ -526,7 +528,9 @@ def _in_rect(x: float, z: float, rect: tuple[float, float, float, float], eps: f
     return rect[0] - eps <= x <= rect[1] + eps and rect[2] - eps <= z <= rect[3] + eps
 
 
-def _first_blocked(fp: FloorPlan, i: int, j: int, r: int, limit: int = 6) -> tuple[int, tuple[float, float]] | None:
+def _first_blocked(
+    fp: FloorPlan, i: int, j: int, r: int, limit: int = 6
+) -> tuple[int, tuple[float, float]] | None:
     di, dj = _DIRS[r]
     for k in range(1, limit + 1):
         a, b = i + di * k, j + dj * k
@@ -559,9 +563,8 @@ def _compute_goal_states(fp: FloorPlan, t: Target) -> list[tuple[int, int, int]]
                 continue
             k, (hx, hz) = hit
             if t.kind == "box":
-                if k in (2, 3) or (t.tall and k == 4):
-                    if _in_rect(hx, hz, t.footprint, 0.01):
-                        goals.append((i, j, r))
+                if (k in (2, 3) or (t.tall and k == 4)) and _in_rect(hx, hz, t.footprint, 0.01):
+                    goals.append((i, j, r))
             else:
                 if not _in_rect(hx, hz, t.footprint, 0.01) or k > 4:
                     continue
@@ -708,7 +711,9 @@ class Episode:
         for a in range(len(xs) - 1):
             for b in range(len(zs) - 1):
                 k = a * nzc + b
-                quads.append(((k, k + nzc, k + nzc + 1, k + 1), pal["floor0" if (a + b) % 2 == 0 else "floor1"]))
+                quads.append(
+                    ((k, k + nzc, k + nzc + 1, k + 1), pal["floor0" if (a + b) % 2 == 0 else "floor1"])
+                )
         tiles = (corners, quads)
         hgt = 2.6
         walls = [
@@ -754,7 +759,11 @@ class Episode:
         boxes = []
         if rec.cls == "Microwave":
             boxes.append(Box(x0, x1, 0.0, 0.9, z0, z1, (150, 140, 125)))
-            front = (14, 14, 16) if rec.oid in self.opened else ((255, 180, 60) if rec.oid in self.on else (105, 120, 150))
+            front = (
+                (14, 14, 16)
+                if rec.oid in self.opened
+                else ((255, 180, 60) if rec.oid in self.on else (105, 120, 150))
+            )
             boxes.append(Box(x0, x1, 0.9, h, z0, z1, col, {rec.front: front} if rec.front else {}))
         elif rec.kind == "inside":
             front = (30, 30, 34) if rec.oid in self.opened else col
@@ -780,13 +789,17 @@ class Episode:
         elif rec.kind == "sink":
             boxes.append(Box(x0, x1, 0.0, h, z0, z1, col))
             sx0, sx1, sz0, sz1, _ = rec.surface
-            boxes.append(Box(sx0 + 0.05, sx1 - 0.05, h, h + 0.004, sz0 + 0.05, sz1 - 0.05, (70, 95, 120), shade=False))
+            boxes.append(
+                Box(sx0 + 0.05, sx1 - 0.05, h, h + 0.004, sz0 + 0.05, sz1 - 0.05, (70, 95, 120), shade=False)
+            )
             fx, fz = _corner_spot(rec)
             fx = (x0 + x1) / 2 if rec.front in ("+z", "-z") else fx
             fz = (z0 + z1) / 2 if rec.front in ("+x", "-x") else fz
             boxes.append(Box(fx - 0.03, fx + 0.03, h, h + 0.3, fz - 0.03, fz + 0.03, (185, 185, 195)))
             if rec.extra_ids["faucet"] in self.on:
-                boxes.append(Box(fx - 0.02, fx + 0.02, h, h + 0.28, fz - 0.02, fz + 0.02, (120, 180, 255), shade=False))
+                boxes.append(
+                    Box(fx - 0.02, fx + 0.02, h, h + 0.28, fz - 0.02, fz + 0.02, (120, 180, 255), shade=False)
+                )
         else:
             boxes.append(Box(x0, x1, 0.0, h, z0, z1, col))
         return boxes
@@ -834,7 +847,9 @@ class Episode:
         else:
             self.frames.append(b"")
         n = len(self.images)
-        self.images.append({"high_idx": self.high_idx, "image_name": f"{n:09d}.png", "low_idx": len(self.low_actions)})
+        self.images.append(
+            {"high_idx": self.high_idx, "image_name": f"{n:09d}.png", "low_idx": len(self.low_actions)}
+        )
 
     def act(self, action: str, target_box: Box | None = None, **api: object) -> None:
         """Record the frame before the action, then the action, then apply its effect on the pose."""
@@ -854,7 +869,11 @@ class Episode:
             if action == "MoveAhead":
                 api_action["moveMagnitude"] = 0.25
         self.low_actions.append(
-            {"api_action": api_action, "discrete_action": {"action": discrete, "args": args}, "high_idx": self.high_idx}
+            {
+                "api_action": api_action,
+                "discrete_action": {"action": discrete, "args": args},
+                "high_idx": self.high_idx,
+            }
         )
         i, j, r = self.state
         if action == "MoveAhead":
@@ -878,7 +897,11 @@ class Episode:
 
     def subgoal(self, action: str, args: list[str], planner: dict) -> None:
         self.high_pddl.append(
-            {"discrete_action": {"action": action, "args": args}, "high_idx": len(self.high_pddl), "planner_action": planner}
+            {
+                "discrete_action": {"action": action, "args": args},
+                "high_idx": len(self.high_pddl),
+                "planner_action": planner,
+            }
         )
         self.high_idx = len(self.high_pddl) - 1
 
@@ -896,8 +919,14 @@ class Episode:
         dx, dz = fx - x, fz - z
         if abs(dx) + abs(dz) < 1e-6:
             dx, dz = target.aim[0] - x, target.aim[2] - z
-        bearing = math.degrees(math.atan2(dx * math.cos(ang) - dz * math.sin(ang), dx * math.sin(ang) + dz * math.cos(ang)))
-        word = "ahead" if abs(bearing) < 40 else ("behind" if abs(bearing) > 140 else ("right" if bearing > 0 else "left"))
+        bearing = math.degrees(
+            math.atan2(dx * math.cos(ang) - dz * math.sin(ang), dx * math.sin(ang) + dz * math.cos(ang))
+        )
+        word = (
+            "ahead"
+            if abs(bearing) < 40
+            else ("behind" if abs(bearing) > 140 else ("right" if bearing > 0 else "left"))
+        )
         hz = _best_horizon(self.fp, final, target.aim)
         loc = f"loc|{round(fx / GRID)}|{round(fz / GRID)}|{final[2]}|{hz}"
         self.subgoal("GotoLocation", [_pddl_name(dest_cls)], {"action": "GotoLocation", "location": loc})
@@ -976,7 +1005,9 @@ def _shade(c: tuple[int, int, int], f: float) -> tuple[int, int, int]:
     return (int(c[0] * f), int(c[1] * f), int(c[2] * f))
 
 
-def _ray_hit(x: float, z: float, di: int, dj: int, rect: tuple[float, float, float, float]) -> tuple[float, float]:
+def _ray_hit(
+    x: float, z: float, di: int, dj: int, rect: tuple[float, float, float, float]
+) -> tuple[float, float]:
     """Where a ray along a grid direction first enters a rectangle (clamped when it misses)."""
     x0, x1, z0, z1 = rect
     if di > 0:
@@ -999,7 +1030,9 @@ class _Retry(Exception):
 # --- Trial generation ------------------------------------------------------------------------------
 
 
-def _spot_on(rec: Receptacle, size: tuple[float, float, float], rng: np.random.Generator, others: list[Thing]):
+def _spot_on(
+    rec: Receptacle, size: tuple[float, float, float], rng: np.random.Generator, others: list[Thing]
+) -> tuple[float, float, float] | None:
     sx0, sx1, sz0, sz1, sy = rec.surface
     for _ in range(30):
         hx, hz = size[0] / 2, size[2] / 2
@@ -1080,8 +1113,17 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
     start_recs = {t.parent for t in targets}
     dest_cands = [r for r in surfaces if r.oid not in start_recs and r.oid != fp.lamp_host]
     if task_type != "look_at_obj_in_light":
-        if fp.room == "kitchen" and task_type == "pick_and_place_simple" and not sliced and rng.random() < 0.3:
-            dest_cands += [r for r in recs if r.kind in ("inside", "sink") and r.cls != "Microwave" and r.oid not in start_recs]
+        if (
+            fp.room == "kitchen"
+            and task_type == "pick_and_place_simple"
+            and not sliced
+            and rng.random() < 0.3
+        ):
+            dest_cands += [
+                r
+                for r in recs
+                if r.kind in ("inside", "sink") and r.cls != "Microwave" and r.oid not in start_recs
+            ]
         if not dest_cands:
             raise _Retry("no destination")
         dest = _pick(rng, dest_cands)
@@ -1117,7 +1159,12 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
     def put_on(rec: Receptacle) -> None:
         held = ep.held
         assert held is not None
-        planner = {"action": "PutObject", "objectId": held.oid, "receptacleObjectId": rec.oid, "forceVisible": True}
+        planner = {
+            "action": "PutObject",
+            "objectId": held.oid,
+            "receptacleObjectId": rec.oid,
+            "forceVisible": True,
+        }
         ep.subgoal("PutObject", [_pddl_name(held.cls), _pddl_name(rec.cls)], planner)
         if rec.openable:
             ep.open(rec)
@@ -1162,7 +1209,11 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
             word = ep.goto(_point_target(fp, lamp.pos, lamp.parent), "DeskLamp")
             ann_steps.append(("goto", {"dir": word, "dest": "DeskLamp"}))
             lamp_cls, lamp_oid, lamp_box = "DeskLamp", lamp.oid, ep._thing_boxes(lamp)[-1]
-        ep.subgoal("ToggleObject", [lamp_cls.lower()], {"action": "ToggleObject", "objectId": lamp_oid, "forceVisible": True})
+        ep.subgoal(
+            "ToggleObject",
+            [lamp_cls.lower()],
+            {"action": "ToggleObject", "objectId": lamp_oid, "forceVisible": True},
+        )
         ep.toggle(lamp_oid, True, lamp_box)
         ann_steps.append(("toggle", {"lamp": lamp_cls}))
         dest_cls, toggle = None, lamp_cls
@@ -1172,7 +1223,9 @@ def _make_trial(fp: FloorPlan, rng: np.random.Generator, task_type: str, render:
             app = by_cls["Microwave" if "heat" in task_type else "Fridge"]
             goto_rec(app)
             kind = "HeatObject" if "heat" in task_type else "CoolObject"
-            ep.subgoal(kind, [_pddl_name(obj_cls)], {"action": kind, "objectId": app.oid, "forceVisible": True})
+            ep.subgoal(
+                kind, [_pddl_name(obj_cls)], {"action": kind, "objectId": app.oid, "forceVisible": True}
+            )
             t = ep.held
             assert t is not None
             ep.open(app)
@@ -1241,7 +1294,12 @@ def _annotations(rng: np.random.Generator, task_type: str, pddl: dict, ann_steps
     anns = []
     for _ in range(n):
         obj = _pick(rng, _names(pddl["object_target"]))
-        fields = {"obj": obj, "a_obj": _article(obj), "objs": _plural(obj), "src": _pick(rng, _names(src_cls))}
+        fields = {
+            "obj": obj,
+            "a_obj": _article(obj),
+            "objs": _plural(obj),
+            "src": _pick(rng, _names(src_cls)),
+        }
         if pddl["parent_target"]:
             rc = pddl["parent_target"]
             fields["recep"] = _pick(rng, _names(rc))
@@ -1301,10 +1359,13 @@ def _trial_json(fp: FloorPlan, trial: dict, task_type: str, task_id: str, seed: 
                 "z": z,
             },
             "object_poses": [
-                {"objectName": name, "position": {"x": p[0], "y": p[1], "z": p[2]},
-                 "rotation": {"x": 0.0, "y": float(rot), "z": 0.0}}
+                {
+                    "objectName": name,
+                    "position": {"x": p[0], "y": p[1], "z": p[2]},
+                    "rotation": {"x": 0.0, "y": float(rot), "z": 0.0},
+                }
                 for name, p, rot in init_things
-            ],  # fmt: skip
+            ],
             "object_toggles": [],
             "random_seed": seed,
             "scene_num": fp.number,
@@ -1385,9 +1446,8 @@ def generate_synthetic_alfred(
     if num_floor_plans < 1 or num_unseen_floor_plans < 1:
         raise ValueError("num_floor_plans and num_unseen_floor_plans must be >= 1")
     for sub in ("json_2.1.0", "layouts"):
-        if (root / sub).exists():
-            if not overwrite:
-                raise FileExistsError(f"{root / sub} exists; pass overwrite=True (--overwrite) to replace it")
+        if (root / sub).exists() and not overwrite:
+            raise FileExistsError(f"{root / sub} exists; pass overwrite=True (--overwrite) to replace it")
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".synthetic-", dir=root))
     try:
@@ -1433,6 +1493,8 @@ def _generate(out: Path, num_train: int, num_valid: int, seed: int, n_fp: int, n
     jobs = [("train", a) for a in _assign(num_train, arng, seen_fps)]
     jobs += [("valid_seen", a) for a in _assign(num_valid, arng, seen_fps)]
     jobs += [("valid_unseen", a) for a in _assign(num_valid, arng, unseen_fps)]
+    for split in ("train", "valid_seen", "valid_unseen"):
+        (out / "json_2.1.0" / split).mkdir(parents=True)
     seeds = trial_seed.spawn(len(jobs))
     base_time = 1767225600  # 2026-01-01, trial names are made-up timestamps
     for n, ((split, (fp, task_type)), s) in enumerate(zip(jobs, seeds)):
@@ -1443,7 +1505,9 @@ def _generate(out: Path, num_train: int, num_valid: int, seed: int, n_fp: int, n
                 break
             except _Retry:
                 if attempt == 49:
-                    raise RuntimeError(f"could not make a {task_type} trial in FloorPlan{fp.number}") from None
+                    raise RuntimeError(
+                        f"could not make a {task_type} trial in FloorPlan{fp.number}"
+                    ) from None
         stamp = time.strftime("%Y%m%d_%H%M%S", time.gmtime(base_time + 37 * n + int(rng.integers(30))))
         task_id = f"trial_T{stamp}_{int(rng.integers(10**6)):06d}"
         pd = trial["pddl"]
