@@ -130,6 +130,22 @@ def test_failed_build_leaves_nothing(rows, processor, tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_undecoded_frames_give_the_same_features(rows, processor, tmp_path: Path) -> None:
+    import datasets
+
+    enc = FakeEncoder()
+    undecoded = rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
+    a = FeatureLookup(
+        load_feature_cache(build_feature_cache(rows, enc, processor, tmp_path / "a"), enc.clip_fingerprint())
+    )
+    b = FeatureLookup(
+        load_feature_cache(
+            build_feature_cache(undecoded, enc, processor, tmp_path / "b"), enc.clip_fingerprint()
+        )
+    )
+    np.testing.assert_array_equal(a(rows[0])["image_embeds"], b(rows[0])["image_embeds"])
+
+
 def test_streaming_rows_and_overwrite(rows, processor, tmp_path: Path) -> None:
     enc = FakeEncoder()
     out = build_feature_cache(rows.to_iterable_dataset(num_shards=1), enc, processor, tmp_path / "c")
