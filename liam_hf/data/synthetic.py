@@ -34,7 +34,7 @@ import numpy as np
 from liam_hf.data.render import Box, Camera, Group, projected_bbox, render_frame
 from liam_hf.processing.processing_liam import OBJECT_TO_ID, OBJECTS
 
-__all__ = ["FLOOR_PLAN_BASE", "TASK_TYPES", "generate_synthetic_alfred"]
+__all__ = ["FLOOR_PLAN_BASE", "TASK_TYPES", "class_colors", "generate_synthetic_alfred", "tree_digest"]
 
 GRID = 0.25
 AGENT_Y = 0.900998
