@@ -261,3 +261,10 @@ def test_loads_through_the_reader_with_one_frame_per_step(synth: Path) -> None:
     m = maps.semantic_maps(row)
     assert m.shape == (len(row["actions"]), 4, 60, 60)
     assert m[-1, 0].sum() > 0 and m[-1, 1].sum() > 0  # obstacles and explored floor from our layouts
+
+
+def test_every_class_the_generator_can_use_is_in_the_vocabulary() -> None:
+    from liam_hf.data import synthetic
+
+    names = set(synthetic.FURNITURE) | {c for pool in synthetic.OBJECT_POOLS.values() for c in pool}
+    assert not sorted(n for n in names | {"DeskLamp", "Faucet"} if n not in OBJECT_TO_ID)
