@@ -533,7 +533,7 @@ def test_bf16_autocast_runs_forward_and_backward():
     assert torch.isfinite(out.loss) and model.action_head.weight.grad is not None
 
 
-@pytest.mark.parametrize("name", ["RN50", "MobileCLIP2-S0"])
+@pytest.mark.parametrize("name", ["RN50", pytest.param("MobileCLIP2-S0", marks=pytest.mark.slow)])
 def test_open_clip_backbones_survive_save_and_load(name, tmp_path):
     torch.manual_seed(0)
     model = LiamForActionPrediction.from_open_clip(name, hidden_size=64, num_attention_heads=4).eval()
