@@ -909,24 +909,12 @@ class Episode:
     def goto(self, target: Target, dest_cls: str) -> str:
         """GotoLocation: navigate, then look down / up to centre the target. Returns the turn word."""
         i, j, r = self.state
-        x, z = self.fp.xz(i, j)
         plan = plan_navigation(self.fp, self.state, target)
         if plan is None:
             raise _Retry("no path")
         actions, final = plan
         fx, fz = self.fp.xz(final[0], final[1])
-        ang = math.radians(90 * r)
-        dx, dz = fx - x, fz - z
-        if abs(dx) + abs(dz) < 1e-6:
-            dx, dz = target.aim[0] - x, target.aim[2] - z
-        bearing = math.degrees(
-            math.atan2(dx * math.cos(ang) - dz * math.sin(ang), dx * math.sin(ang) + dz * math.cos(ang))
-        )
-        word = (
-            "ahead"
-            if abs(bearing) < 40
-            else ("behind" if abs(bearing) > 140 else ("right" if bearing > 0 else "left"))
-        )
+        word = _turn_word(actions, self.fp, (i, j, r), target)
         hz = _best_horizon(self.fp, final, target.aim)
         loc = f"loc|{round(fx / GRID)}|{round(fz / GRID)}|{final[2]}|{hz}"
         self.subgoal("GotoLocation", [_pddl_name(dest_cls)], {"action": "GotoLocation", "location": loc})
@@ -999,6 +987,24 @@ class Episode:
             best = (float(np.clip(x + di, sx0, sx1)), float(np.clip(z + dj, sz0, sz1)))
         jitter = rng.uniform(-0.02, 0.02, size=2)
         return (round(best[0] + float(jitter[0]), 4), round(sy, 4), round(best[1] + float(jitter[1]), 4))
+
+
+def _turn_word(actions: list[str], fp: FloorPlan, start: tuple[int, int, int], target: Target) -> str:
+    """How the navigation step starts, for its instruction: the turns before the first step ahead
+    ("left", "right", "behind" for two turns), "ahead" when it walks off straight away."""
+    lead = []
+    for a in actions:
+        if a == "MoveAhead":
+            break
+        lead.append(a)
+    if len(lead) >= 2:
+        return "behind"
+    if lead:
+        return "left" if lead[0] == "RotateLeft" else "right"
+    if not actions:  # already there: say where the target is
+        bearing = _bearing_cost(fp, *start, target.aim)
+        return "ahead" if bearing < math.radians(40) else "behind"
+    return "ahead"
 
 
 def _shade(c: tuple[int, int, int], f: float) -> tuple[int, int, int]:
