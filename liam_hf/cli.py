@@ -177,6 +177,16 @@ def run_command(command: str, cfg: Any) -> Any:
     raise ValueError(f"unknown command {command!r}")
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from liam_hf.training.checkpoint import CheckpointError
+    from liam_hf.training.config import DataError
+
+    return (ConfigError, CheckpointError, DataError, FileNotFoundError)
+
+
+USER_ERRORS = _user_errors()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `liam` console script."""
     parser = build_parser()
@@ -185,7 +195,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(ns)
     except ConfigError as exc:
         parser.exit(2, f"liam {ns.command}: error: {exc}\n")
-    run_command(ns.command, cfg)
+    try:
+        run_command(ns.command, cfg)
+    except USER_ERRORS as exc:  # bad input found by the checks that run before any work: one clear line
+        parser.exit(2, f"liam {ns.command}: error: {exc}\n")
     return 0
 
 

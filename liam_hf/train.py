@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from liam_hf.cli import add_config_options, overrides_from_args
+from liam_hf.cli import USER_ERRORS, add_config_options, overrides_from_args
 from liam_hf.training.config import ConfigError, TrainConfig, load_config
 
 
@@ -31,7 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     from liam_hf.training.trainer import run_from_env, train
 
     run_from_env()
-    out = train(cfg)
+    try:
+        out = train(cfg)
+    except USER_ERRORS as exc:
+        parser.exit(2, f"liam_hf.train: error: {exc}\n")
     print(f"saved to {out}")
     return 0
 

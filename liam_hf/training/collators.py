@@ -73,7 +73,9 @@ class EpisodeCollator:
 
     def __call__(self, rows: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
         lengths = [episode_length(r, self.max_frames) for r in rows]
-        kwargs: dict[str, Any] = {"instructions": [instruction_of(r) for r in rows], "return_tensors": "pt"}
+        kwargs: dict[str, Any] = {"return_tensors": "pt"}
+        if self.features is None or not self.text_features:
+            kwargs["instructions"] = [instruction_of(r) for r in rows]
         have_actions = all(len(r["actions"]) for r in rows)
         if have_actions:
             kwargs["actions"] = [list(r["actions"][:n]) for r, n in zip(rows, lengths)]

@@ -35,6 +35,10 @@ class ConfigError(ValueError):
     """A config file or option that cannot be used (unknown key, wrong type, bad value)."""
 
 
+class DataError(ValueError):
+    """A dataset that cannot be used (empty, no actions, no frames where frames are needed)."""
+
+
 def _help(text: str, **kw: Any) -> Any:
     """A dataclass field carrying its help text (shown by `liam <command> --help`)."""
     return field(metadata={"help": text}, **kw)

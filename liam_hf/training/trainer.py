@@ -41,17 +41,13 @@ from liam_hf.training.checkpoint import (
     write_checkpoint,
 )
 from liam_hf.training.collators import EpisodeCollator, PairCollator, episode_length
-from liam_hf.training.config import ConfigError, TrainConfig, config_to_dict, save_config
+from liam_hf.training.config import ConfigError, DataError, TrainConfig, config_to_dict, save_config
 
 logger = logging.getLogger(__name__)
 
 TRAINING_CONFIG_FILE = "training_config.json"
 LOG_FILE = "train_log.jsonl"  # one JSON line per optimisation step (loss, lr, accuracies, throughput)
 INTERACTION_IDS = (5, 11)  # inclusive range of the interaction action ids (DESIGN 6.1)
-
-
-class DataError(ValueError):
-    """A dataset that cannot be trained on (empty, no actions, no frames where frames are needed)."""
 
 
 # --- model loading ---------------------------------------------------------------------------------------
@@ -372,19 +368,6 @@ def train(cfg: TrainConfig) -> Path:
     config = model.config
     pairs = cfg.stage == "image-action"
 
-    features = None
-    if cfg.stage == "train" and cfg.use_feature_cache != "never":
-        from liam_hf.training.features import feature_lookup
-
-        features = feature_lookup(cfg, model, processor, rows, accelerator)
-    if pairs:
-        collate = PairCollator(processor)
-    else:
-        collate = EpisodeCollator(
-            processor, use_images=config.use_images if cfg.stage == "train" else True,
-            use_map=config.use_map and cfg.stage == "train", map_object_classes=cfg.map_object_classes,
-            max_frames=cfg.max_frames, features=features, with_labels=cfg.stage == "train")
-
     if cfg.streaming:
         if cfg.max_steps is None:
             raise ConfigError("streaming data has no length: set max_steps")
@@ -395,11 +378,25 @@ def train(cfg: TrainConfig) -> Path:
             from liam_hf.training.collators import pair_index
 
             counts = frame_counts(rows)
-            units = [u for u in pair_index({"actions": rows["actions"], "num_frames": counts}, cfg.max_frames)]
+            units = pair_index({"actions": rows["actions"], "num_frames": counts}, cfg.max_frames)
         else:
             units = list(range(len(rows)))
         plan = BatchPlan(units, cfg.batch_size, cfg.gradient_accumulation_steps, world, cfg.seed)
         total_steps = cfg.max_steps or cfg.num_epochs * plan.steps_per_epoch
+
+    features = None
+    if cfg.stage == "train" and cfg.use_feature_cache != "never":
+        from liam_hf.training.features import feature_lookup
+
+        passes = None if plan is None else total_steps * plan.global_batch / len(plan.units)
+        features = feature_lookup(cfg, model, processor, rows, accelerator, expected_passes=passes)
+    if pairs:
+        collate = PairCollator(processor)
+    else:
+        collate = EpisodeCollator(
+            processor, use_images=config.use_images if cfg.stage == "train" else True,
+            use_map=config.use_map and cfg.stage == "train", map_object_classes=cfg.map_object_classes,
+            max_frames=cfg.max_frames, features=features, with_labels=cfg.stage == "train")
 
     trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not trainable:

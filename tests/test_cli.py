@@ -1,0 +1,115 @@
+"""The `liam` command: --help of every subcommand, options mapping to config fields, clear errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import pytest
+from training_utils import REPO, TINY_MODEL, synthetic_root
+
+from liam_hf.cli import COMMANDS, build_parser, config_from_args, main
+from liam_hf.training.config import TrainConfig
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_help_of_every_subcommand(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert f"liam {command}" in text and "--config" in text
+
+
+def test_console_script_help():
+    proc = subprocess.run([sys.executable, "-m", "liam_hf.cli", "--help"], capture_output=True, text=True,
+                          cwd=REPO, timeout=120)
+    assert proc.returncode == 0
+    for command in COMMANDS:
+        assert command in proc.stdout
+
+
+def test_every_option_is_a_config_field():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, (cls, _) in COMMANDS.items():
+        fields = {f.name for f in dataclasses.fields(cls)}
+        dests = {a.dest for a in sub.choices[name]._actions if a.dest not in ("help", "config")}
+        assert dests <= fields, (name, dests - fields)
+        assert fields - dests <= {"stage"}, (name, fields - dests)  # stage is --stage or implied
+
+
+def test_options_override_the_config_file(tmp_path):
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("batch_size: 4\nlearning_rate: 0.01\nmodel:\n  use_map: false\n")
+    ns = build_parser().parse_args(["pretrain", "--stage", "triple", "--config", str(cfg_file), "--batch_size",
+                                    "2", "--model", "hidden_size=64", "--resume", "--max_frames", "none",
+                                    "--map_object_classes", "Apple", "Mug", "--no-progress_bar"])
+    cfg = config_from_args(ns)
+    assert isinstance(cfg, TrainConfig)
+    assert (cfg.stage, cfg.batch_size, cfg.learning_rate) == ("triple", 2, 0.01)
+    assert cfg.model == {"use_map": False, "hidden_size": 64}
+    assert cfg.resume == "latest" and cfg.max_frames is None and cfg.progress_bar is False
+    assert cfg.map_object_classes == ["Apple", "Mug"]
+    cfg = config_from_args(build_parser().parse_args(["evaluate", "--splits", "valid_seen", "--batch_size", "3"]))
+    assert cfg.splits == ["valid_seen"] and cfg.batch_size == 3
+
+
+def test_bad_config_exits_before_running(tmp_path, capsys):
+    cfg_file = tmp_path / "bad.yaml"
+    cfg_file.write_text("batch_size: 4\nlearning_rat: 0.01\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--config", str(cfg_file)])
+    assert exc.value.code == 2
+    assert "unknown key(s) ['learning_rat']" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--model", "use_map=maybe", "--data_source", "x"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["train", "--batch_size", "two"])
+
+
+def test_train_cli_errors_are_reported_cleanly(tmp_path, capsys):
+    """A run-time check (here: a dataset path that does not exist) exits with status 2 and one message."""
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--data_source", str(tmp_path / "nowhere"), "--output_dir", str(tmp_path / "o"),
+              "--model", f"clip_model_config={json.dumps(TINY_MODEL['clip_model_config'])}"])
+    assert exc.value.code == 2
+    assert "nowhere" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="session")
+def synth(tmp_path_factory):
+    return synthetic_root(tmp_path_factory)
+
+
+def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
+    """liam train -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
+    cfg_file = tmp_path / "tiny.json"
+    cfg_file.write_text(json.dumps({"data_source": str(synth), "model": {**TINY_MODEL, "use_map": True},
+                                    "max_frames": 8, "log_with": "tensorboard", "progress_bar": False,
+                                    "save_steps": 1, "batch_size": 2, "max_steps": 2}))
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(cfg_file), "--output_dir", str(out)]) == 0
+    assert list((out / "logs").rglob("events.out.tfevents*")), "no TensorBoard events"
+    ev = tmp_path / "eval"
+    assert main(["evaluate", "--model_path", str(out), "--data_source", str(synth), "--output_dir", str(ev),
+                 "--max_frames", "8", "--max_train_episodes", "12"]) == 0
+    results = json.loads((ev / "results.json").read_text())
+    for split in ("valid_seen", "valid_unseen"):
+        assert set(results[split]) >= {"accuracy", "macro_f1", "per_class", "baselines"}
+        assert set(results[split]["baselines"]) == {"previous_action", "last_3_actions", "last_5_actions"}
+        assert (ev / f"confusion_{split}.png").exists()
+    assert "| LIAM |" in capsys.readouterr().out
+    pred = tmp_path / "pred.json"
+    assert main(["predict", "--model_path", str(out), "--data_source", str(synth), "--split", "valid_seen",
+                 "--max_steps", "5", "--output", str(pred)]) == 0
+    actions = json.loads(pred.read_text())
+    assert len(actions) == 4 and all(1 <= len(a) <= 5 for a in actions.values())
+    push_dir = tmp_path / "push"
+    main(["push", "--model_path", str(out), "--repo_id", "user/liam-tiny", "--results", str(ev / "results.json"),
+          "--dry-run", "--dry_run_dir", str(push_dir)])
+    card = (push_dir / "README.md").read_text()
+    assert "previous_action" in card and "model.safetensors" in {p.name for p in push_dir.iterdir()}
