@@ -563,16 +563,16 @@ def _compute_goal_states(fp: FloorPlan, t: Target) -> list[tuple[int, int, int]]
                 continue
             k, (hx, hz) = hit
             if t.kind == "box":
-                if (k in (2, 3) or (t.tall and k == 4)) and _in_rect(hx, hz, t.footprint, 0.01):
+                if (k == 2 or (t.tall and k == 3)) and _in_rect(hx, hz, t.footprint, 0.01):
                     goals.append((i, j, r))
             else:
-                if not _in_rect(hx, hz, t.footprint, 0.01) or k > 4:
+                if not _in_rect(hx, hz, t.footprint, 0.01) or k > 2:
                     continue
                 ang = math.radians(90 * r)
                 dx, dz = t.aim[0] - x, t.aim[2] - z
                 fwd = dx * math.sin(ang) + dz * math.cos(ang)
                 lat = dx * math.cos(ang) - dz * math.sin(ang)
-                if 0.35 <= fwd <= 1.15 and abs(lat) <= 0.42 * fwd:
+                if 0.35 <= fwd <= 1.3 and abs(lat) <= 0.42 * fwd:
                     goals.append((i, j, r))
     return goals
 
@@ -829,8 +829,8 @@ class Episode:
         if self.held is not None:
             body, top = class_colors(self.held.cls)
             w, h, _ = self.held.size()
-            pw = int(np.clip(w * 260, 24, 90))
-            ph = int(np.clip(h * 260, 26, 80))
+            pw = int(np.clip(w * 400, 44, 110))
+            ph = int(np.clip(h * 400, 40, 90))
             x2, y2 = 292, 299
             overlay.append(((x2 - pw, y2 - ph, x2, y2), body))
             overlay.append(((x2 - pw, y2 - ph, x2, y2 - ph + max(4, ph // 4)), top))
