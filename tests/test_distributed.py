@@ -35,7 +35,9 @@ def _init_weights(cfg):
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
-COMMON = dict(max_steps=3, learning_rate=3e-3, model={"use_map": False})
+#: fp32: bf16 autocast results depend on the thread count's reduction order (a 2-thread process and two
+#: 1-thread ranks differ by ~1e-4 after 3 Adam steps), fp32 ones agree to ~1e-7.
+COMMON = dict(max_steps=3, learning_rate=3e-3, mixed_precision="no", model={"use_map": False})
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
@@ -52,7 +54,7 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     two = tmp_path / "two"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "liam_hf.train", "--config", str(cfg_file),
-           "--stage", "train", "--batch_size", "2", "--max_steps", "3", "--learning_rate", "3e-3",
+           "--stage", "train", "--batch_size", "2", "--max_steps", "3", "--learning_rate", "3e-3", "--mixed_precision", "no",
            "--output_dir", str(two)]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -61,7 +63,7 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     init = _init_weights(tiny_train_config(synth, tmp_path / "x", **COMMON))
     trained = load_file(str(one / "model.safetensors"))
     moved = max((trained[k] - init[k]).abs().max().item() for k in trained)
-    assert diff < 1e-4 and moved > 100 * diff, (diff, moved)
+    assert diff < 1e-5 and moved > 100 * diff, (diff, moved)
     assert [r["loss"] for r in read_log(one)] == pytest.approx([r["loss"] for r in read_log(two)], abs=1e-4)
 
 
@@ -73,7 +75,7 @@ def test_global_batch_normalisation(synth, tmp_path):
     b = train(tiny_train_config(synth, tmp_path / "b", batch_size=2, gradient_accumulation_steps=2,
                                 **{**COMMON, "model": model}))
     diff, _ = _max_diff(a, b)
-    assert diff < 1e-4, diff
+    assert diff < 1e-5, diff
 
 
 def test_streaming_is_split_by_node(synth, tmp_path):

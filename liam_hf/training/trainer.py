@@ -308,8 +308,13 @@ def combine_losses(sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor
 def make_accelerator(cfg: TrainConfig) -> Any:
     """Accelerator for this machine: CPU ranks under torchrun use gloo (accelerate needs cpu=True for that)."""
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState, GradientState
     from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
 
+    # several runs in one process (the demo, tests) may differ in mixed precision: start from a fresh
+    # accelerator state (the process group, in PartialState, is kept)
+    AcceleratorState._reset_state(reset_partial_state=False)
+    GradientState._reset_state()
     on_cpu = not torch.cuda.is_available()
     project = ProjectConfiguration(project_dir=cfg.output_dir, logging_dir=str(Path(cfg.output_dir) / "logs"))
     # some parameters take no part in a given configuration (the no-pixels placeholder when frames are
