@@ -4,10 +4,7 @@ Importing `liam_hf` registers LIAM with `AutoConfig`, `AutoModel`, `AutoModelFor
 `AutoProcessor` (DESIGN 3).
 """
 
-from __future__ import annotations
-
-from typing import Any
-
+from liam_hf.agent import AgentStep, LiamAgent
 from liam_hf.hub import register_auto_classes as _register_auto_classes
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
@@ -16,6 +13,7 @@ from liam_hf.processing.processing_liam import LiamProcessor
 _register_auto_classes()
 
 __all__ = [
+    "AgentStep",
     "LiamAgent",
     "LiamConfig",
     "LiamForActionPrediction",
@@ -24,11 +22,3 @@ __all__ = [
 ]
 __version__ = "0.1.0"
 
-
-def __getattr__(name: str) -> Any:
-    # LiamAgent is imported on first use, so `import liam_hf` stays light and never fails on it.
-    if name == "LiamAgent":
-        from liam_hf.agent import LiamAgent
-
-        return LiamAgent
-    raise AttributeError(f"module 'liam_hf' has no attribute {name!r}")

@@ -11,7 +11,7 @@ from liam_hf.data.feature_cache import (
 from liam_hf.data.maps import dead_reckon, load_precomputed_maps, semantic_maps
 from liam_hf.data.parquet import build_alfred_parquet, push_folder_to_hub, split_by_node
 
-# coordinator: from liam_hf.data.synthetic import generate_synthetic_alfred  (synthetic helper's module)
+from liam_hf.data.synthetic import generate_synthetic_alfred, tree_digest
 
 __all__ = [
     "FEATURES",
@@ -22,6 +22,7 @@ __all__ = [
     "build_alfred_parquet",
     "build_feature_cache",
     "dead_reckon",
+    "generate_synthetic_alfred",
     "list_trials",
     "load_alfred",
     "load_feature_cache",
@@ -30,4 +31,5 @@ __all__ = [
     "read_cache_info",
     "semantic_maps",
     "split_by_node",
+    "tree_digest",
 ]
