@@ -1,12 +1,14 @@
 # liam demo: synthetic mini-ALFRED, a small random-init CLIP, both pre-training stages, end-to-end training,
 # evaluation against the action-history baselines. Offline; about 10 minutes on 2 CPU cores.
 out: demo_out
-num_train: 160
+num_train: 320
 num_valid: 40
+num_floor_plans: 24
 seed: 0
-pretrain_steps: 60
-train_steps: 300
+image_action_steps: 200
+triple_steps: 80
+train_steps: 2000
 train_batch_size: 8
 train_learning_rate: 1.0e-3
-use_map: true
+use_map: false
 mixed_precision: bf16

@@ -25,7 +25,7 @@ def test_help_of_every_subcommand(command, capsys):
 
 def test_console_script_help():
     proc = subprocess.run([sys.executable, "-m", "liam_hf.cli", "--help"], capture_output=True, text=True,
-                          cwd=REPO, timeout=120)
+                          cwd=REPO, timeout=120, check=False)
     assert proc.returncode == 0
     for command in COMMANDS:
         assert command in proc.stdout
@@ -113,3 +113,23 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
           "--dry-run", "--dry_run_dir", str(push_dir)])
     card = (push_dir / "README.md").read_text()
     assert "previous_action" in card and "model.safetensors" in {p.name for p in push_dir.iterdir()}
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path, capsys):
+    """`liam demo` on a fresh folder: offline, <= 10 minutes, and the trained model beats every
+    action-history baseline (accuracy and macro-F1) on the synthetic validation splits."""
+    import time
+
+    start = time.perf_counter()
+    assert main(["demo", "--config", str(REPO / "configs" / "demo.yaml"), "--out", str(tmp_path / "demo"),
+                 "--no-progress_bar"]) == 0
+    wall = time.perf_counter() - start
+    summary = json.loads((tmp_path / "demo" / "results" / "demo_summary.json").read_text())
+    printed = capsys.readouterr().out
+    assert "| LIAM |" in printed and "previous_action" in printed
+    assert summary["beats_every_baseline"]["valid_seen"], summary
+    m = summary["matching_valid_seen"]
+    assert m["image-action"]["i2a_accuracy"] > m["zero-shot"]["i2a_accuracy"] + 0.2
+    assert m["triple"]["t2i_accuracy"] > m["zero-shot"]["t2i_accuracy"]
+    assert wall < 600, f"demo took {wall:.0f} s"

@@ -37,7 +37,7 @@ def _init_weights(cfg):
 
 #: fp32: bf16 autocast results depend on the thread count's reduction order (a 2-thread process and two
 #: 1-thread ranks differ by ~1e-4 after 3 Adam steps), fp32 ones agree to ~1e-7.
-COMMON = dict(max_steps=3, learning_rate=3e-3, mixed_precision="no", model={"use_map": False})
+COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model": {"use_map": False}}
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
@@ -56,7 +56,7 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "liam_hf.train", "--config", str(cfg_file),
            "--stage", "train", "--batch_size", "2", "--max_steps", "3", "--learning_rate", "3e-3", "--mixed_precision", "no",
            "--output_dir", str(two)]
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     one = train(tiny_train_config(synth, tmp_path / "one", batch_size=2, gradient_accumulation_steps=2, **COMMON))
     diff, _ = _max_diff(one, two)

@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from liam_hf.processing.processing_liam import ACTION_TO_ID
 
 from liam_hf.evaluation.baselines import HistoryBaseline
 from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
 from liam_hf.evaluation.report import results_table, write_results
-from liam_hf.processing.processing_liam import ACTION_TO_ID
 
 MOVE, LEFT, RIGHT, PICK, STOP = (ACTION_TO_ID[a] for a in
                                  ("MoveAhead_25", "RotateLeft_90", "RotateRight_90", "PickupObject", "<<stop>>"))

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
+import numpy as np
 import pytest
+import torch
+from safetensors.torch import load_file
+from training_utils import REAL_ALFRED, read_log, synthetic_root, tiny_train_config
 
 from liam_hf.training.checkpoint import (
     CheckpointError,
@@ -16,7 +21,7 @@ from liam_hf.training.checkpoint import (
     write_checkpoint,
 )
 from liam_hf.training.config import STAGE_DEFAULTS, ConfigError, EvalConfig, TrainConfig, load_config
-from liam_hf.training.trainer import BatchPlan, cosine_lambda
+from liam_hf.training.trainer import BatchPlan, DataError, build_model, cosine_lambda, train
 
 # --- configs -----------------------------------------------------------------------------------------
 
@@ -67,7 +72,7 @@ def test_bad_override_names_the_key():
 def test_every_shipped_config_loads():
     from pathlib import Path
 
-    from liam_hf.training.config import CONFIG_CLASSES, read_config_file
+    from liam_hf.training.config import CONFIG_CLASSES
 
     files = sorted(Path(__file__).resolve().parents[1].glob("configs/*.yaml"))
     assert files, "configs/ is empty"
@@ -152,7 +157,7 @@ def test_cosine_schedule():
     assert fn(55) == pytest.approx(0.1 + 0.9 * 0.5)
     assert fn(100) == pytest.approx(0.1)
     values = [fn(s) for s in range(10, 101)]
-    assert all(a >= b for a, b in zip(values, values[1:]))
+    assert all(a >= b for a, b in itertools.pairwise(values))
 
 
 def test_saved_config_round_trips(tmp_path):
@@ -166,11 +171,7 @@ def test_saved_config_round_trips(tmp_path):
 
 # --- the stages on synthetic data ------------------------------------------------------------------------
 
-import torch  # noqa: E402
-from safetensors.torch import load_file  # noqa: E402
-from training_utils import REAL_ALFRED, read_log, synthetic_root, tiny_train_config  # noqa: E402
 
-from liam_hf.training.trainer import DataError, build_model, train  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -209,8 +210,8 @@ def test_loss_normalisation_matches_the_model(synth, tmp_path):
 
 def test_resume_continues_exactly(synth, tmp_path):
     """Stopped at step 2 and resumed == uninterrupted (dropout on, 2 accumulation steps)."""
-    base = dict(max_steps=4, save_steps=2, gradient_accumulation_steps=2, batch_size=2, learning_rate=1e-3,
-                model={"use_map": False})
+    base = {"max_steps": 4, "save_steps": 2, "gradient_accumulation_steps": 2, "batch_size": 2,
+            "learning_rate": 1e-3, "model": {"use_map": False}}
     full = train(tiny_train_config(synth, tmp_path / "full", **base))
     part = tmp_path / "part"
     train(tiny_train_config(synth, part, stop_after_steps=2, **base))
@@ -224,12 +225,21 @@ def test_resume_continues_exactly(synth, tmp_path):
     assert [r["loss"] for r in read_log(full)] == [r["loss"] for r in read_log(part)]
 
 
-def test_three_stages_chain_and_loss_falls(synth, tmp_path):
-    """image-action -> triple -> train: the loss falls in each stage; from_pretrained(output) works."""
+def test_three_stages_chain_loss_falls_and_matching_beats_zero_shot(synth, tmp_path):
+    """image-action -> triple -> train: the loss falls in each stage, pre-training raises Table 1's
+    matching accuracies above the untrained (zero-shot) model's, and from_pretrained(output) works."""
+    from liam_hf.evaluation.evaluate import matching_accuracies
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+    from liam_hf.training.trainer import load_rows
 
-    ia = train(tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=16,
-                                 learning_rate=2e-3))
+    ia_cfg = tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=20,
+                               learning_rate=2e-3)
+    torch.manual_seed(ia_cfg.seed)
+    zero, processor = build_model(ia_cfg)
+    zero.config.pretraining_stage = "triple"
+    rows = load_rows(str(synth), "train", annotations="first")
+    before = matching_accuracies(zero, processor, rows, pairs_per_batch=64)
+    ia = train(ia_cfg)
     tri = train(tiny_train_config(synth, tmp_path / "tri", stage="triple", batch_size=3, max_steps=16,
                                   learning_rate=2e-3, init_from=str(ia)))
     e2e = train(tiny_train_config(synth, tmp_path / "e2e", stage="train", batch_size=4, max_steps=16,
@@ -237,31 +247,15 @@ def test_three_stages_chain_and_loss_falls(synth, tmp_path):
     for folder in (ia, tri, e2e):
         losses = [r["loss"] for r in read_log(folder)]
         assert np.mean(losses[-4:]) < np.mean(losses[:4]), (folder.name, losses)
-    assert isinstance(LiamForContrastivePretraining.from_pretrained(tri), LiamForContrastivePretraining)
+    after_ia = matching_accuracies(LiamForContrastivePretraining.from_pretrained(ia), processor, rows)
+    tri_model = LiamForContrastivePretraining.from_pretrained(tri)
+    after_tri = matching_accuracies(tri_model, processor, rows)
+    assert after_ia["i2a_accuracy"] > before["i2a_accuracy"] + 0.1, (before, after_ia)
+    assert after_tri["i2a_accuracy"] > before["i2a_accuracy"] + 0.1, (before, after_tri)
+    assert "t2i_accuracy" in after_tri and "t2i_accuracy" in read_log(tri)[0]
     model = LiamForActionPrediction.from_pretrained(e2e)
     assert model.config.use_map is False
     assert (e2e / "processor_config.json").exists() and (e2e / "training_config.json").exists()
-    assert "t2i_accuracy" in read_log(tri)[0] and "i2a_accuracy" in read_log(ia)[0]
-
-
-def test_pretraining_beats_zero_shot_matching(synth, tmp_path):
-    """Table 1's I2A matching accuracy after image-action pre-training exceeds the untrained model's."""
-    from liam_hf.evaluation.evaluate import matching_accuracies
-    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
-    from liam_hf.training.trainer import load_rows
-
-    cfg = tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=30,
-                            learning_rate=2e-3)
-    torch.manual_seed(cfg.seed)
-    zero, processor = build_model(cfg)
-    rows = load_rows(str(synth), "train", annotations="first")
-    before = matching_accuracies(zero, processor, rows, pairs_per_batch=64)
-    trained = LiamForContrastivePretraining.from_pretrained(train(cfg))
-    after = matching_accuracies(trained, processor, rows, pairs_per_batch=64)
-    assert after["i2a_accuracy"] > before["i2a_accuracy"] + 0.1, (before, after)
-
-
-import numpy as np  # noqa: E402
 
 
 def test_use_images_false_on_real_alfred_annotations(tmp_path):
@@ -274,6 +268,15 @@ def test_use_images_false_on_real_alfred_annotations(tmp_path):
                                   max_steps=2, batch_size=2, model={"use_images": False}))
     assert LiamForActionPrediction.from_pretrained(out).config.use_images is False
     assert len(read_log(out)) == 2
+    # and `liam predict` rolls it out on the leaderboard split without a plan, its own actions fed back
+    from liam_hf.evaluation.evaluate import predict
+    from liam_hf.training.config import PredictConfig
+
+    pred = predict(load_config(PredictConfig, overrides={
+        "model_path": str(out), "data_source": str(REAL_ALFRED), "split": "tests_seen", "max_episodes": 2,
+        "max_steps": 4, "output": str(tmp_path / "pred.json")}))
+    assert len(pred) == 2 and all(1 <= len(a) <= 4 for a in pred.values())
+    assert json.loads((tmp_path / "pred.json").read_text()) == pred
 
 
 # --- bad input: clear errors before any step ---------------------------------------------------------------

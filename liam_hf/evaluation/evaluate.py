@@ -258,5 +258,13 @@ def predict(cfg: PredictConfig) -> dict[str, list[str]]:
     return out
 
 
-__all__ = ["evaluate", "predict", "matching_accuracies", "teacher_forced_predictions", "fit_baselines",
-           "baseline_metrics", "results_table", "load_model"]
+__all__ = [
+    "baseline_metrics",
+    "evaluate",
+    "fit_baselines",
+    "load_model",
+    "matching_accuracies",
+    "predict",
+    "results_table",
+    "teacher_forced_predictions",
+]

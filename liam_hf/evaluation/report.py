@@ -37,8 +37,8 @@ def results_table(results: dict[str, Any], model_name: str = "LIAM") -> str:
     if matching:
         if lines:
             lines.append("")
-        lines += ["Matching accuracy (%) (Table 1: I2A among the unique actions of batches of 64 pairs; T2I in "
-                  "batches of 3 episodes of at most 21 frames).", "",
+        lines += [("Matching accuracy (%) (Table 1: I2A among the unique actions of batches of 64 pairs; T2I in "
+                   "batches of 3 episodes of at most 21 frames)."), "",
                   "| split | I2A | T2I |", "|---|---:|---:|"]
         for s, m in matching.items():
             lines.append(f"| {s} | {_pct(m.get('i2a_accuracy'))} | {_pct(m.get('t2i_accuracy'))} |")

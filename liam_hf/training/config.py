@@ -6,6 +6,7 @@ Unknown keys and values of the wrong type are errors raised before anything runs
 The `model` field is a dict of `LiamConfig` overrides; its keys are checked against `LiamConfig` too.
 """
 
+# ruff: noqa: RUF009  (`_help` is dataclasses.field with a help text; ruff cannot see that)
 from __future__ import annotations
 
 import dataclasses
@@ -162,14 +163,17 @@ class DemoConfig:
     """`liam demo`: the whole pipeline offline on synthetic data with a small CLIP (DESIGN 5.2)."""
 
     out: str = _help("demo folder (data, runs, results)", default="demo_out")
-    num_train: int = _help("synthetic training trajectories", default=160)
+    num_train: int = _help("synthetic training trajectories", default=320)
     num_valid: int = _help("synthetic trajectories per validation split", default=40)
     seed: int = _help("seed for data and training", default=0)
-    pretrain_steps: int = _help("optimisation steps per pre-training stage", default=60)
-    train_steps: int = _help("end-to-end optimisation steps", default=300)
+    num_floor_plans: int = _help("synthetic floor plans of train / valid_seen", default=24)
+    image_action_steps: int = _help("image-action pre-training steps (64 pairs each)", default=200)
+    triple_steps: int = _help("triple pre-training steps (3 episodes each)", default=80)
+    train_steps: int = _help("end-to-end optimisation steps", default=2000)
     train_batch_size: int = _help("end-to-end episodes per batch", default=8)
     train_learning_rate: float = _help("end-to-end peak learning rate (cosine to a tenth)", default=1e-3)
-    use_map: bool = _help("give the end-to-end model the semantic maps", default=True)
+    use_map: bool = _help("give the end-to-end model the semantic maps (slower: a conv over 60x60 per step)",
+                          default=False)
     mixed_precision: Literal["no", "bf16", "fp16"] = _help("autocast precision", default="bf16")
     progress_bar: bool = _help("show progress bars", default=True)
 

@@ -32,6 +32,9 @@ DEMO_MODEL: dict[str, Any] = {
     "adapter_hidden_size": 64,
     "max_position_embeddings": 512,
     "language_granularity": "sentence",
+    # every previous action token, not only a_{t-1} (DESIGN 1.4's k = 0): the synthetic tasks' open / put /
+    # close sequences need more history than one action, and the k-gram baselines have it
+    "num_input_actions": 0,
 }
 
 
@@ -67,11 +70,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t = time.perf_counter()
     if not (data / "json_2.1.0" / "train").is_dir():
         generate_synthetic_alfred(data, num_train=cfg.num_train, num_valid=cfg.num_valid, seed=cfg.seed,
-                                  overwrite=True)
+                                  num_floor_plans=cfg.num_floor_plans, overwrite=True)
     lap("synthetic data", t)
 
     ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data,
-                           batch_size=64, max_steps=cfg.pretrain_steps, learning_rate=1e-3, weight_decay=0.2)
+                           batch_size=64, max_steps=cfg.image_action_steps, learning_rate=1e-3, weight_decay=0.2)
     valid = load_rows(str(data), "valid_seen", annotations="first")
 
     t = time.perf_counter()
@@ -87,7 +90,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     lap("pre-training, image-action", t)
     t = time.perf_counter()
     tri = train(_stage_config(cfg, "triple", out / "pretrain_triple", data, batch_size=3,
-                              max_steps=cfg.pretrain_steps, learning_rate=5e-4, weight_decay=0.2, max_frames=32,
+                              max_steps=cfg.triple_steps, learning_rate=5e-4, weight_decay=0.2, max_frames=32,
                               init_from=str(ia)))
     lap("pre-training, triple", t)
     t = time.perf_counter()
@@ -118,8 +121,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     summary = {"wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timings,
                "matching_valid_seen": matching, "beats_every_baseline": beats}
     (out / "results" / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    matching_md = ["", "Matching accuracy (%) on valid_seen (Table 1 protocol: I2A in batches of 64 pairs, T2I in "
-                   "batches of 3 episodes of at most 21 frames):", "", "| model | I2A | T2I |", "|---|---:|---:|"]
+    matching_md = ["", ("Matching accuracy (%) on valid_seen (Table 1 protocol: I2A in batches of 64 pairs, T2I in "
+                        "batches of 3 episodes of at most 21 frames):"), "", "| model | I2A | T2I |", "|---|---:|---:|"]
     for name, m in matching.items():
         t2i = f"{100 * m['t2i_accuracy']:.2f}" if "t2i_accuracy" in m else "-"
         matching_md.append(f"| {name} | {100 * m['i2a_accuracy']:.2f} | {t2i} |")
