@@ -41,7 +41,7 @@ COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
-    """torchrun --nproc_per_node 2 (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
+    """torchrun (and accelerate launch) with 2 processes (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
     accumulation steps: same global batches, same dropout, same weights (within float tolerance)."""
     if shutil.which("torchrun") is None and not os.path.exists(os.path.join(os.path.dirname(sys.executable),
                                                                               "torchrun")):
@@ -65,6 +65,18 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     moved = max((trained[k] - init[k]).abs().max().item() for k in trained)
     assert diff < 1e-5 and moved > 100 * diff, (diff, moved)
     assert [r["loss"] for r in read_log(one)] == pytest.approx([r["loss"] for r in read_log(two)], abs=1e-4)
+
+    # `accelerate launch -m liam_hf.train` runs the same entry point: 2 gloo ranks (accelerate 1.16 starts
+    # them with --multi_gpu on a GPU-less machine; --cpu --num_processes 2 would start one) give the same
+    accelerate = os.path.join(os.path.dirname(sys.executable), "accelerate")
+    if os.path.exists(accelerate):
+        acc = tmp_path / "acc"
+        cmd_acc = [accelerate, "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+                   "--mixed_precision", "no", "--dynamo_backend", "no", *cmd[cmd.index("-m"):-1], str(acc)]
+        proc = subprocess.run(cmd_acc, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        diff_acc, _ = _max_diff(one, acc)
+        assert diff_acc < 1e-5, diff_acc
 
 
 def test_global_batch_normalisation(synth, tmp_path):
