@@ -170,7 +170,7 @@ def frame_counts(rows: Any) -> list[int]:
     import pyarrow.compute as pc
 
     out: list[int] = []
-    for table in rows.select_columns(["frames"]).with_format("arrow").iter(batch_size=1024):
+    for table in rows.select_columns(["frames"]).with_format("arrow").iter(batch_size=256):
         out += pc.list_value_length(table.column("frames")).to_pylist()
     return out
 
@@ -464,7 +464,6 @@ def train(cfg: TrainConfig) -> Path:
         micro = [_to_device(next(batches), device) for _ in range(accum)]
         log: dict[str, float] = {}
         if cfg.stage == "train":
-            outputs_list = []
             sums_list = []
             for i, batch in enumerate(micro):
                 ctx = accelerator.no_sync(model) if i < accum - 1 else _nullcontext()
@@ -472,8 +471,7 @@ def train(cfg: TrainConfig) -> Path:
                     _reseed(cfg.seed, step, rank * accum + i)
                     outputs = model(**batch)
                     sums = action_loss_sums(outputs, batch, config)
-                    outputs_list.append(outputs)
-                    sums_list.append(sums)
+                    sums_list.append({k: v.detach() for k, v in sums.items()})
                     if i == 0:  # counts of the global batch are needed before the first backward
                         counts = _global_counts(micro, config, accelerator)
                     loss = combine_losses(sums, counts, config) * world
@@ -481,7 +479,6 @@ def train(cfg: TrainConfig) -> Path:
             step_loss = torch.stack([combine_losses(s, counts, config) for s in sums_list]).sum().detach()
             step_loss = accelerator.reduce(step_loss, reduction="sum")
             n_samples = sum(int(b["action_ids"].shape[0]) for b in micro)
-            outputs_list.clear()
         else:
             losses, i2a, t2i = [], [], []
             for i, batch in enumerate(micro):
