@@ -6,7 +6,7 @@ num_valid: 40
 num_floor_plans: 24
 seed: 0
 image_action_steps: 200
-triple_steps: 80
+triple_steps: 200
 train_steps: 2000
 train_batch_size: 8
 train_learning_rate: 1.0e-3

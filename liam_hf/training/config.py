@@ -168,7 +168,7 @@ class DemoConfig:
     seed: int = _help("seed for data and training", default=0)
     num_floor_plans: int = _help("synthetic floor plans of train / valid_seen", default=24)
     image_action_steps: int = _help("image-action pre-training steps (64 pairs each)", default=200)
-    triple_steps: int = _help("triple pre-training steps (3 episodes each)", default=80)
+    triple_steps: int = _help("triple pre-training steps (3 episodes each)", default=200)
     train_steps: int = _help("end-to-end optimisation steps", default=2000)
     train_batch_size: int = _help("end-to-end episodes per batch", default=8)
     train_learning_rate: float = _help("end-to-end peak learning rate (cosine to a tenth)", default=1e-3)
