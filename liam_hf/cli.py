@@ -31,7 +31,10 @@ COMMANDS: dict[str, tuple[type, str]] = {
     "demo": (DemoConfig, "run the whole pipeline offline on synthetic data and print the results table"),
     "pretrain": (TrainConfig, "contrastive pre-training: --stage image-action (stage 1) or triple (stage 2)"),
     "train": (TrainConfig, "end-to-end action-prediction training with frozen CLIP"),
-    "evaluate": (EvalConfig, "teacher-forced metrics + baselines (or Table 1 matching for pre-training models)"),
+    "evaluate": (
+        EvalConfig,
+        "teacher-forced metrics + baselines (or Table 1 matching for pre-training models)",
+    ),
     "predict": (PredictConfig, "roll the agent out on episodes without a plan, write actions per task id"),
     "push": (PushConfig, "upload model + processor + model card to the Hub (--dry-run writes the folder)"),
 }
@@ -79,43 +82,79 @@ def add_config_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
         alias = "--" + f.name.replace("_", "-")
         names = [flag] if alias == flag else [flag, alias]
         help_text = f.metadata.get("help", "")
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        )
         help_text += f" (default: {default!r})" if default not in (None, [], {}) else ""
         origin = get_origin(tp)
-        inner_types = [a for a in get_args(tp) if a is not type(None)] if origin in (Union, types.UnionType) else []
+        inner_types = (
+            [a for a in get_args(tp) if a is not type(None)] if origin in (Union, types.UnionType) else []
+        )
         if f.name == "model":
-            parser.add_argument(flag, dest="model", action="append", type=_parse_model_item,
-                                default=argparse.SUPPRESS, metavar="KEY=VALUE",
-                                help="LiamConfig field, repeatable (e.g. --model use_map=false)")
+            parser.add_argument(
+                flag,
+                dest="model",
+                action="append",
+                type=_parse_model_item,
+                default=argparse.SUPPRESS,
+                metavar="KEY=VALUE",
+                help="LiamConfig field, repeatable (e.g. --model use_map=false)",
+            )
         elif f.name == "resume":
-            parser.add_argument(*names, dest=f.name, nargs="?", const="latest", default=argparse.SUPPRESS,
-                                help=help_text + "; bare --resume = latest")
+            parser.add_argument(
+                *names,
+                dest=f.name,
+                nargs="?",
+                const="latest",
+                default=argparse.SUPPRESS,
+                help=help_text + "; bare --resume = latest",
+            )
         elif tp is bool:
-            parser.add_argument(*names, dest=f.name, action=argparse.BooleanOptionalAction,
-                                default=argparse.SUPPRESS, help=help_text)
+            parser.add_argument(
+                *names,
+                dest=f.name,
+                action=argparse.BooleanOptionalAction,
+                default=argparse.SUPPRESS,
+                help=help_text,
+            )
         elif origin is list or (inner_types and get_origin(inner_types[0]) is list):
             list_tp = tp if origin is list else inner_types[0]
             (inner,) = get_args(list_tp)
-            parser.add_argument(*names, dest=f.name, nargs="*", type=inner, default=argparse.SUPPRESS,
-                                help=help_text)
+            parser.add_argument(
+                *names, dest=f.name, nargs="*", type=inner, default=argparse.SUPPRESS, help=help_text
+            )
         else:
             conv, choices, optional = _scalar(tp)
-            parser.add_argument(*names, dest=f.name, type=_none_or(conv) if optional else conv, choices=choices,
-                                default=argparse.SUPPRESS, help=help_text,
-                                metavar=None if choices else f.name.upper())
+            parser.add_argument(
+                *names,
+                dest=f.name,
+                type=_none_or(conv) if optional else conv,
+                choices=choices,
+                default=argparse.SUPPRESS,
+                help=help_text,
+                metavar=None if choices else f.name.upper(),
+            )
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The `liam` parser with its six subcommands."""
-    parser = argparse.ArgumentParser(prog="liam", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="liam",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (cls, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=f"liam {name}: {help_text}. {cls.__doc__}")
         if name == "pretrain":
-            p.add_argument("--stage", required=True, choices=["image-action", "triple"],
-                           help="pre-training stage (DESIGN 1.6 / 1.7)")
+            p.add_argument(
+                "--stage",
+                required=True,
+                choices=["image-action", "triple"],
+                help="pre-training stage (DESIGN 1.6 / 1.7)",
+            )
             add_config_options(p, cls, skip=("stage",))
         elif name == "train":
             add_config_options(p, cls, skip=("stage",))

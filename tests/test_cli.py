@@ -24,8 +24,14 @@ def test_help_of_every_subcommand(command, capsys):
 
 
 def test_console_script_help():
-    proc = subprocess.run([sys.executable, "-m", "liam_hf.cli", "--help"], capture_output=True, text=True,
-                          cwd=REPO, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "liam_hf.cli", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 0
     for command in COMMANDS:
         assert command in proc.stdout
@@ -44,16 +50,35 @@ def test_every_option_is_a_config_field():
 def test_options_override_the_config_file(tmp_path):
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text("batch_size: 4\nlearning_rate: 0.01\nmodel:\n  use_map: false\n")
-    ns = build_parser().parse_args(["pretrain", "--stage", "triple", "--config", str(cfg_file), "--batch_size",
-                                    "2", "--model", "hidden_size=64", "--resume", "--max_frames", "none",
-                                    "--map_object_classes", "Apple", "Mug", "--no-progress_bar"])
+    ns = build_parser().parse_args(
+        [
+            "pretrain",
+            "--stage",
+            "triple",
+            "--config",
+            str(cfg_file),
+            "--batch_size",
+            "2",
+            "--model",
+            "hidden_size=64",
+            "--resume",
+            "--max_frames",
+            "none",
+            "--map_object_classes",
+            "Apple",
+            "Mug",
+            "--no-progress_bar",
+        ]
+    )
     cfg = config_from_args(ns)
     assert isinstance(cfg, TrainConfig)
     assert (cfg.stage, cfg.batch_size, cfg.learning_rate) == ("triple", 2, 0.01)
     assert cfg.model == {"use_map": False, "hidden_size": 64}
     assert cfg.resume == "latest" and cfg.max_frames is None and cfg.progress_bar is False
     assert cfg.map_object_classes == ["Apple", "Mug"]
-    cfg = config_from_args(build_parser().parse_args(["evaluate", "--splits", "valid_seen", "--batch_size", "3"]))
+    cfg = config_from_args(
+        build_parser().parse_args(["evaluate", "--splits", "valid_seen", "--batch_size", "3"])
+    )
     assert cfg.splits == ["valid_seen"] and cfg.batch_size == 3
 
 
@@ -74,8 +99,17 @@ def test_bad_config_exits_before_running(tmp_path, capsys):
 def test_train_cli_errors_are_reported_cleanly(tmp_path, capsys):
     """A run-time check (here: a dataset path that does not exist) exits with status 2 and one message."""
     with pytest.raises(SystemExit) as exc:
-        main(["train", "--data_source", str(tmp_path / "nowhere"), "--output_dir", str(tmp_path / "o"),
-              "--model", f"clip_model_config={json.dumps(TINY_MODEL['clip_model_config'])}"])
+        main(
+            [
+                "train",
+                "--data_source",
+                str(tmp_path / "nowhere"),
+                "--output_dir",
+                str(tmp_path / "o"),
+                "--model",
+                f"clip_model_config={json.dumps(TINY_MODEL['clip_model_config'])}",
+            ]
+        )
     assert exc.value.code == 2
     assert "nowhere" in capsys.readouterr().err
 
@@ -88,15 +122,42 @@ def synth(tmp_path_factory):
 def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
     """liam train -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
     cfg_file = tmp_path / "tiny.json"
-    cfg_file.write_text(json.dumps({"data_source": str(synth), "model": {**TINY_MODEL, "use_map": True},
-                                    "max_frames": 8, "log_with": "tensorboard", "progress_bar": False,
-                                    "save_steps": 1, "batch_size": 2, "max_steps": 2}))
+    cfg_file.write_text(
+        json.dumps(
+            {
+                "data_source": str(synth),
+                "model": {**TINY_MODEL, "use_map": True},
+                "max_frames": 8,
+                "log_with": "tensorboard",
+                "progress_bar": False,
+                "save_steps": 1,
+                "batch_size": 2,
+                "max_steps": 2,
+            }
+        )
+    )
     out = tmp_path / "run"
     assert main(["train", "--config", str(cfg_file), "--output_dir", str(out)]) == 0
     assert list((out / "logs").rglob("events.out.tfevents*")), "no TensorBoard events"
     ev = tmp_path / "eval"
-    assert main(["evaluate", "--model_path", str(out), "--data_source", str(synth), "--output_dir", str(ev),
-                 "--max_frames", "8", "--max_train_episodes", "12"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model_path",
+                str(out),
+                "--data_source",
+                str(synth),
+                "--output_dir",
+                str(ev),
+                "--max_frames",
+                "8",
+                "--max_train_episodes",
+                "12",
+            ]
+        )
+        == 0
+    )
     results = json.loads((ev / "results.json").read_text())
     for split in ("valid_seen", "valid_unseen"):
         assert set(results[split]) >= {"accuracy", "macro_f1", "per_class", "baselines"}
@@ -104,13 +165,41 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
         assert (ev / f"confusion_{split}.png").exists()
     assert "| LIAM |" in capsys.readouterr().out
     pred = tmp_path / "pred.json"
-    assert main(["predict", "--model_path", str(out), "--data_source", str(synth), "--split", "valid_seen",
-                 "--max_steps", "5", "--output", str(pred)]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                "--model_path",
+                str(out),
+                "--data_source",
+                str(synth),
+                "--split",
+                "valid_seen",
+                "--max_steps",
+                "5",
+                "--output",
+                str(pred),
+            ]
+        )
+        == 0
+    )
     actions = json.loads(pred.read_text())
     assert len(actions) == 4 and all(1 <= len(a) <= 5 for a in actions.values())
     push_dir = tmp_path / "push"
-    main(["push", "--model_path", str(out), "--repo_id", "user/liam-tiny", "--results", str(ev / "results.json"),
-          "--dry-run", "--dry_run_dir", str(push_dir)])
+    main(
+        [
+            "push",
+            "--model_path",
+            str(out),
+            "--repo_id",
+            "user/liam-tiny",
+            "--results",
+            str(ev / "results.json"),
+            "--dry-run",
+            "--dry_run_dir",
+            str(push_dir),
+        ]
+    )
     card = (push_dir / "README.md").read_text()
     assert "previous_action" in card and "model.safetensors" in {p.name for p in push_dir.iterdir()}
 
@@ -122,8 +211,19 @@ def test_demo_end_to_end(tmp_path, capsys):
     import time
 
     start = time.perf_counter()
-    assert main(["demo", "--config", str(REPO / "configs" / "demo.yaml"), "--out", str(tmp_path / "demo"),
-                 "--no-progress_bar"]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--config",
+                str(REPO / "configs" / "demo.yaml"),
+                "--out",
+                str(tmp_path / "demo"),
+                "--no-progress_bar",
+            ]
+        )
+        == 0
+    )
     wall = time.perf_counter() - start
     summary = json.loads((tmp_path / "demo" / "results" / "demo_summary.json").read_text())
     printed = capsys.readouterr().out

@@ -43,22 +43,54 @@ COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
     """torchrun (and accelerate launch) with 2 processes (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
     accumulation steps: same global batches, same dropout, same weights (within float tolerance)."""
-    if shutil.which("torchrun") is None and not os.path.exists(os.path.join(os.path.dirname(sys.executable),
-                                                                              "torchrun")):
+    if shutil.which("torchrun") is None and not os.path.exists(
+        os.path.join(os.path.dirname(sys.executable), "torchrun")
+    ):
         pytest.skip("torchrun not installed")
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
     cfg_file = tmp_path / "tiny.json"
-    cfg_file.write_text(json.dumps({"data_source": str(synth), "model": {**TINY_MODEL, "use_map": False},
-                                    "max_frames": 8, "log_with": "none", "progress_bar": False,
-                                    "save_steps": 0, "logging_steps": 1}))
+    cfg_file.write_text(
+        json.dumps(
+            {
+                "data_source": str(synth),
+                "model": {**TINY_MODEL, "use_map": False},
+                "max_frames": 8,
+                "log_with": "none",
+                "progress_bar": False,
+                "save_steps": 0,
+                "logging_steps": 1,
+            }
+        )
+    )
     two = tmp_path / "two"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "liam_hf.train", "--config", str(cfg_file),
-           "--stage", "train", "--batch_size", "2", "--max_steps", "3", "--learning_rate", "3e-3", "--mixed_precision", "no",
-           "--output_dir", str(two)]
+    cmd = [
+        torchrun,
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "liam_hf.train",
+        "--config",
+        str(cfg_file),
+        "--stage",
+        "train",
+        "--batch_size",
+        "2",
+        "--max_steps",
+        "3",
+        "--learning_rate",
+        "3e-3",
+        "--mixed_precision",
+        "no",
+        "--output_dir",
+        str(two),
+    ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    one = train(tiny_train_config(synth, tmp_path / "one", batch_size=2, gradient_accumulation_steps=2, **COMMON))
+    one = train(
+        tiny_train_config(synth, tmp_path / "one", batch_size=2, gradient_accumulation_steps=2, **COMMON)
+    )
     diff, _ = _max_diff(one, two)
     init = _init_weights(tiny_train_config(synth, tmp_path / "x", **COMMON))
     trained = load_file(str(one / "model.safetensors"))
@@ -71,9 +103,24 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     accelerate = os.path.join(os.path.dirname(sys.executable), "accelerate")
     if os.path.exists(accelerate):
         acc = tmp_path / "acc"
-        cmd_acc = [accelerate, "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-                   "--mixed_precision", "no", "--dynamo_backend", "no", *cmd[cmd.index("-m"):-1], str(acc)]
-        proc = subprocess.run(cmd_acc, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False)
+        cmd_acc = [
+            accelerate,
+            "launch",
+            "--multi_gpu",
+            "--num_processes",
+            "2",
+            "--num_machines",
+            "1",
+            "--mixed_precision",
+            "no",
+            "--dynamo_backend",
+            "no",
+            *cmd[cmd.index("-m") : -1],
+            str(acc),
+        ]
+        proc = subprocess.run(
+            cmd_acc, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False
+        )
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         diff_acc, _ = _max_diff(one, acc)
         assert diff_acc < 1e-5, diff_acc
@@ -84,8 +131,11 @@ def test_global_batch_normalisation(synth, tmp_path):
     though the episodes differ in length."""
     model = {"use_map": False, "dropout": 0.0, "attention_dropout": 0.0, "adapter_dropout": 0.0}
     a = train(tiny_train_config(synth, tmp_path / "a", batch_size=4, **{**COMMON, "model": model}))
-    b = train(tiny_train_config(synth, tmp_path / "b", batch_size=2, gradient_accumulation_steps=2,
-                                **{**COMMON, "model": model}))
+    b = train(
+        tiny_train_config(
+            synth, tmp_path / "b", batch_size=2, gradient_accumulation_steps=2, **{**COMMON, "model": model}
+        )
+    )
     diff, _ = _max_diff(a, b)
     assert diff < 1e-5, diff
 
@@ -98,10 +148,15 @@ def test_streaming_is_split_by_node(synth, tmp_path):
 
     rows = load_rows(str(synth), "train", streaming=True)
     everything = [(r["trial"], r["annotation_index"]) for r in rows]
-    halves = [[(r["trial"], r["annotation_index"]) for r in split_dataset_by_node(rows, rank=k, world_size=2)]
-              for k in range(2)]
+    halves = [
+        [(r["trial"], r["annotation_index"]) for r in split_dataset_by_node(rows, rank=k, world_size=2)]
+        for k in range(2)
+    ]
     assert not set(halves[0]) & set(halves[1])
     assert sorted(halves[0] + halves[1]) == sorted(everything)
-    out = train(tiny_train_config(synth, tmp_path / "s", streaming=True, batch_size=2, max_steps=2,
-                                  model={"use_map": False}))
+    out = train(
+        tiny_train_config(
+            synth, tmp_path / "s", streaming=True, batch_size=2, max_steps=2, model={"use_map": False}
+        )
+    )
     assert len(read_log(out)) == 2 and (out / "model.safetensors").exists()

@@ -12,8 +12,9 @@ from liam_hf.evaluation.baselines import HistoryBaseline
 from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
 from liam_hf.evaluation.report import results_table, write_results
 
-MOVE, LEFT, RIGHT, PICK, STOP = (ACTION_TO_ID[a] for a in
-                                 ("MoveAhead_25", "RotateLeft_90", "RotateRight_90", "PickupObject", "<<stop>>"))
+MOVE, LEFT, RIGHT, PICK, STOP = (
+    ACTION_TO_ID[a] for a in ("MoveAhead_25", "RotateLeft_90", "RotateRight_90", "PickupObject", "<<stop>>")
+)
 
 
 def test_accuracy_and_macro_f1_by_hand():
@@ -52,8 +53,10 @@ def test_confusion_matrix_png(tmp_path):
 
 
 def test_bigram_baseline_predicts_most_frequent_follower():
-    train = [["MoveAhead_25", "MoveAhead_25", "RotateLeft_90", "<<stop>>"],
-             ["MoveAhead_25", "MoveAhead_25", "MoveAhead_25", "<<stop>>"]]
+    train = [
+        ["MoveAhead_25", "MoveAhead_25", "RotateLeft_90", "<<stop>>"],
+        ["MoveAhead_25", "MoveAhead_25", "MoveAhead_25", "<<stop>>"],
+    ]
     b = HistoryBaseline(1).fit(train)
     assert b.name == "previous_action"
     # after start: Move (2 of 2); after Move: Move 3, Left 1, stop 1 -> Move; after Left: stop
@@ -98,7 +101,9 @@ def test_results_json_and_table(tmp_path):
     table = md_path.read_text()
     assert "| LIAM | 66.67 |" in table and "| previous_action | 50.00 | 25.00 |" in table
     assert "valid_unseen acc" in table and "macro-F1" in table
-    assert "| valid_seen | 12.50 | - |" in results_table({"valid_seen": {"matching": {"i2a_accuracy": 0.125}}})
+    assert "| valid_seen | 12.50 | - |" in results_table(
+        {"valid_seen": {"matching": {"i2a_accuracy": 0.125}}}
+    )
 
 
 def test_metrics_match_numpy_reference():

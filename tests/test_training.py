@@ -37,24 +37,29 @@ def test_stage_defaults_are_the_authors(tmp_path):
 
 
 def test_file_then_overrides_with_base(tmp_path):
-    (tmp_path / "base.yaml").write_text("stage: train\nbatch_size: 4\nmodel:\n  use_map: false\n  hidden_size: 64\n")
+    (tmp_path / "base.yaml").write_text(
+        "stage: train\nbatch_size: 4\nmodel:\n  use_map: false\n  hidden_size: 64\n"
+    )
     (tmp_path / "exp.yaml").write_text("base: base.yaml\nlearning_rate: 0.001\nmodel:\n  hidden_size: 32\n")
     cfg = load_config(TrainConfig, tmp_path / "exp.yaml", {"batch_size": 2, "model": {"dropout": 0.0}})
     assert cfg.batch_size == 2 and cfg.learning_rate == 0.001
     assert cfg.model == {"use_map": False, "hidden_size": 32, "dropout": 0.0}
 
 
-@pytest.mark.parametrize("text, match", [
-    ("stage: train\nlearnin_rate: 0.1\n", "unknown key"),
-    ("stage: train\nbatch_size: '16'\n", "'batch_size'.*must be int"),
-    ("stage: train\nbatch_size: 2.5\n", "must be int"),
-    ("stage: train\nstreaming: 1\n", "must be bool"),
-    ("stage: pretrain\n", "'stage'"),
-    ("stage: train\nmodel:\n  hiden_size: 3\n", "unknown model option 'hiden_size'"),
-    ("stage: train\nmodel:\n  use_map: 'yes'\n", "model option 'use_map'.*bool"),
-    ("stage: train\nbatch_size: 0\n", "batch_size must be >= 1"),
-    ("- a\n- b\n", "mapping"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("stage: train\nlearnin_rate: 0.1\n", "unknown key"),
+        ("stage: train\nbatch_size: '16'\n", "'batch_size'.*must be int"),
+        ("stage: train\nbatch_size: 2.5\n", "must be int"),
+        ("stage: train\nstreaming: 1\n", "must be bool"),
+        ("stage: pretrain\n", "'stage'"),
+        ("stage: train\nmodel:\n  hiden_size: 3\n", "unknown model option 'hiden_size'"),
+        ("stage: train\nmodel:\n  use_map: 'yes'\n", "model option 'use_map'.*bool"),
+        ("stage: train\nbatch_size: 0\n", "batch_size must be >= 1"),
+        ("- a\n- b\n", "mapping"),
+    ],
+)
 def test_bad_config_is_a_clear_error(tmp_path, text, match):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -76,8 +81,14 @@ def test_every_shipped_config_loads():
 
     files = sorted(Path(__file__).resolve().parents[1].glob("configs/*.yaml"))
     assert files, "configs/ is empty"
-    prefixes = {"pretrain_": "train", "train_": "train", "evaluate": "evaluate", "predict": "predict",
-                "push": "push", "demo": "demo"}
+    prefixes = {
+        "pretrain_": "train",
+        "train_": "train",
+        "evaluate": "evaluate",
+        "predict": "predict",
+        "push": "push",
+        "demo": "demo",
+    }
     for f in files:
         command = next((c for p, c in prefixes.items() if f.name.startswith(p)), None)
         if command is None:
@@ -96,6 +107,7 @@ def test_every_shipped_config_loads():
 def _writer(payload: str):
     def save(d):
         (d / "state.txt").write_text(payload)
+
     return save
 
 
@@ -127,8 +139,11 @@ def test_checkpoint_from_another_run_is_refused(tmp_path):
     with pytest.raises(CheckpointError, match="not a complete liam checkpoint"):
         read_checkpoint(tmp_path / "random")
     with pytest.raises(CheckpointError, match="hidden_size"):
-        check_resumable({"stage": "train", "model": {"hidden_size": 64}},
-                        {"stage": "train", "model": {"hidden_size": 32}}, "ckpt")
+        check_resumable(
+            {"stage": "train", "model": {"hidden_size": 64}},
+            {"stage": "train", "model": {"hidden_size": 32}},
+            "ckpt",
+        )
 
 
 # --- data order and schedule ------------------------------------------------------------------------------
@@ -172,8 +187,6 @@ def test_saved_config_round_trips(tmp_path):
 # --- the stages on synthetic data ------------------------------------------------------------------------
 
 
-
-
 @pytest.fixture(scope="session")
 def synth(tmp_path_factory):
     return synthetic_root(tmp_path_factory)
@@ -203,15 +216,24 @@ def test_loss_normalisation_matches_the_model(synth, tmp_path):
 
     with torch.no_grad():
         out = model(**batch)
-        ours = combine_losses(action_loss_sums(out, batch, model.config), _global_counts([batch], model.config,
-                                                                                         _Acc), model.config)
+        ours = combine_losses(
+            action_loss_sums(out, batch, model.config),
+            _global_counts([batch], model.config, _Acc),
+            model.config,
+        )
     assert ours.item() == pytest.approx(out.loss.item(), rel=1e-5)
 
 
 def test_resume_continues_exactly(synth, tmp_path):
     """Stopped at step 2 and resumed == uninterrupted (dropout on, 2 accumulation steps)."""
-    base = {"max_steps": 4, "save_steps": 2, "gradient_accumulation_steps": 2, "batch_size": 2,
-            "learning_rate": 1e-3, "model": {"use_map": False}}
+    base = {
+        "max_steps": 4,
+        "save_steps": 2,
+        "gradient_accumulation_steps": 2,
+        "batch_size": 2,
+        "learning_rate": 1e-3,
+        "model": {"use_map": False},
+    }
     full = train(tiny_train_config(synth, tmp_path / "full", **base))
     part = tmp_path / "part"
     train(tiny_train_config(synth, part, stop_after_steps=2, **base))
@@ -228,22 +250,43 @@ def test_resume_continues_exactly(synth, tmp_path):
 def test_three_stages_chain_loss_falls_and_matching_beats_zero_shot(synth, tmp_path):
     """image-action -> triple -> train: the loss falls in each stage, pre-training raises Table 1's
     matching accuracies above the untrained (zero-shot) model's, and from_pretrained(output) works."""
-    from liam_hf.evaluation.evaluate import matching_accuracies
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
+
+    from liam_hf.evaluation.evaluate import matching_accuracies
     from liam_hf.training.trainer import load_rows
 
-    ia_cfg = tiny_train_config(synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=20,
-                               learning_rate=2e-3)
+    ia_cfg = tiny_train_config(
+        synth, tmp_path / "ia", stage="image-action", batch_size=32, max_steps=20, learning_rate=2e-3
+    )
     torch.manual_seed(ia_cfg.seed)
     zero, processor = build_model(ia_cfg)
     zero.config.pretraining_stage = "triple"
     rows = load_rows(str(synth), "train", annotations="first")
     before = matching_accuracies(zero, processor, rows, pairs_per_batch=64)
     ia = train(ia_cfg)
-    tri = train(tiny_train_config(synth, tmp_path / "tri", stage="triple", batch_size=3, max_steps=16,
-                                  learning_rate=2e-3, init_from=str(ia)))
-    e2e = train(tiny_train_config(synth, tmp_path / "e2e", stage="train", batch_size=4, max_steps=16,
-                                  learning_rate=3e-3, init_from=str(tri), model={"use_map": False}))
+    tri = train(
+        tiny_train_config(
+            synth,
+            tmp_path / "tri",
+            stage="triple",
+            batch_size=3,
+            max_steps=16,
+            learning_rate=2e-3,
+            init_from=str(ia),
+        )
+    )
+    e2e = train(
+        tiny_train_config(
+            synth,
+            tmp_path / "e2e",
+            stage="train",
+            batch_size=4,
+            max_steps=16,
+            learning_rate=3e-3,
+            init_from=str(tri),
+            model={"use_map": False},
+        )
+    )
     for folder in (ia, tri, e2e):
         losses = [r["loss"] for r in read_log(folder)]
         assert np.mean(losses[-4:]) < np.mean(losses[:4]), (folder.name, losses)
@@ -264,17 +307,36 @@ def test_use_images_false_on_real_alfred_annotations(tmp_path):
         pytest.skip("real ALFRED annotations not available")
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 
-    out = train(tiny_train_config(REAL_ALFRED, tmp_path / "real", train_split="valid_seen", max_episodes=4,
-                                  max_steps=2, batch_size=2, model={"use_images": False}))
+    out = train(
+        tiny_train_config(
+            REAL_ALFRED,
+            tmp_path / "real",
+            train_split="valid_seen",
+            max_episodes=4,
+            max_steps=2,
+            batch_size=2,
+            model={"use_images": False},
+        )
+    )
     assert LiamForActionPrediction.from_pretrained(out).config.use_images is False
     assert len(read_log(out)) == 2
     # and `liam predict` rolls it out on the leaderboard split without a plan, its own actions fed back
     from liam_hf.evaluation.evaluate import predict
     from liam_hf.training.config import PredictConfig
 
-    pred = predict(load_config(PredictConfig, overrides={
-        "model_path": str(out), "data_source": str(REAL_ALFRED), "split": "tests_seen", "max_episodes": 2,
-        "max_steps": 4, "output": str(tmp_path / "pred.json")}))
+    pred = predict(
+        load_config(
+            PredictConfig,
+            overrides={
+                "model_path": str(out),
+                "data_source": str(REAL_ALFRED),
+                "split": "tests_seen",
+                "max_episodes": 2,
+                "max_steps": 4,
+                "output": str(tmp_path / "pred.json"),
+            },
+        )
+    )
     assert len(pred) == 2 and all(1 <= len(a) <= 4 for a in pred.values())
     assert json.loads((tmp_path / "pred.json").read_text()) == pred
 
@@ -291,8 +353,11 @@ def test_dataset_without_actions_is_refused(tmp_path):
         pytest.skip("real ALFRED annotations not available")
     out = tmp_path / "x"
     with pytest.raises(DataError, match="no actions"):
-        train(tiny_train_config(REAL_ALFRED, out, train_split="tests_seen", max_episodes=2,
-                                model={"use_images": False}))
+        train(
+            tiny_train_config(
+                REAL_ALFRED, out, train_split="tests_seen", max_episodes=2, model={"use_images": False}
+            )
+        )
     assert _nothing_trained(out)
 
 
@@ -319,8 +384,11 @@ def test_checkpoint_of_another_model_is_refused(synth, tmp_path):
     out = tmp_path / "run"
     train(tiny_train_config(synth, out, max_steps=2, stop_after_steps=1, model={"use_map": False}))
     with pytest.raises(CheckpointError, match="hidden_size"):
-        train(tiny_train_config(synth, out, max_steps=2, resume="latest",
-                                model={"use_map": False, "hidden_size": 64}))
+        train(
+            tiny_train_config(
+                synth, out, max_steps=2, resume="latest", model={"use_map": False, "hidden_size": 64}
+            )
+        )
     # a folder that is not a LIAM model
     other = tmp_path / "bert"
     other.mkdir()

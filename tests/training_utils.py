@@ -44,9 +44,18 @@ def tiny_train_config(data: Path | str, out: Path | str, **overrides: Any) -> Tr
     """A quick TrainConfig on `data` with the tiny model (overrides win; `model` entries are merged)."""
     model = copy.deepcopy(TINY_MODEL)
     model.update(overrides.pop("model", {}))
-    values = {"data_source": str(data), "output_dir": str(out), "model": model, "batch_size": 4,
-              "max_steps": 4, "max_frames": 8, "save_steps": 0, "logging_steps": 1, "log_with": "none",
-              "progress_bar": False}
+    values = {
+        "data_source": str(data),
+        "output_dir": str(out),
+        "model": model,
+        "batch_size": 4,
+        "max_steps": 4,
+        "max_frames": 8,
+        "save_steps": 0,
+        "logging_steps": 1,
+        "log_with": "none",
+        "progress_bar": False,
+    }
     values.update(overrides)
     return load_config(TrainConfig, overrides=values)
 

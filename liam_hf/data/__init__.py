@@ -10,7 +10,6 @@ from liam_hf.data.feature_cache import (
 )
 from liam_hf.data.maps import dead_reckon, load_precomputed_maps, semantic_maps
 from liam_hf.data.parquet import build_alfred_parquet, push_folder_to_hub, split_by_node
-
 from liam_hf.data.synthetic import generate_synthetic_alfred, tree_digest
 
 __all__ = [

@@ -45,7 +45,7 @@ class HistoryBaseline:
 
     def _history(self, seq: Sequence[int], t: int, length: int) -> tuple[int, ...]:
         padded = [START] * self.order + list(seq[:t])
-        return tuple(padded[len(padded) - length:]) if length else ()
+        return tuple(padded[len(padded) - length :]) if length else ()
 
     def fit(self, sequences: Iterable[Sequence[int | str]]) -> HistoryBaseline:
         """Count every history length 0..order on the given episodes' action sequences."""

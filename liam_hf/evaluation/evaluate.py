@@ -39,9 +39,10 @@ def load_model(path: str, stage: str | None = None) -> tuple[str, torch.nn.Modul
     from liam_hf.processing.processing_liam import LiamProcessor
 
     if path.startswith(ZERO_SHOT_PREFIX):
-        name, _, tag = path[len(ZERO_SHOT_PREFIX):].partition(":")
-        model = LiamForContrastivePretraining.from_open_clip(name, pretrained=tag or None,
-                                                             pretraining_stage=stage or "triple")
+        name, _, tag = path[len(ZERO_SHOT_PREFIX) :].partition(":")
+        model = LiamForContrastivePretraining.from_open_clip(
+            name, pretrained=tag or None, pretraining_stage=stage or "triple"
+        )
         return "pretraining", model, LiamProcessor.from_config(model.config), {}
     kind = model_kind(path)
     cls = LiamForContrastivePretraining if kind == "pretraining" else LiamForActionPrediction
@@ -64,15 +65,27 @@ def _autocast(precision: str) -> Any:
 
 
 @torch.no_grad()
-def teacher_forced_predictions(model: torch.nn.Module, processor: Any, rows: Any, *, batch_size: int = 8,
-                               map_object_classes: tuple[str, ...] = (), max_frames: int | None = None,
-                               mixed_precision: str = "bf16") -> tuple[np.ndarray, np.ndarray]:
+def teacher_forced_predictions(
+    model: torch.nn.Module,
+    processor: Any,
+    rows: Any,
+    *,
+    batch_size: int = 8,
+    map_object_classes: tuple[str, ...] = (),
+    max_frames: int | None = None,
+    mixed_precision: str = "bf16",
+) -> tuple[np.ndarray, np.ndarray]:
     """(y_true, y_pred) over every real step of every row; predictions are the argmax over the 13 real
     actions with the true previous actions fed in."""
     model.eval()
     device = next(model.parameters()).device
-    collate = EpisodeCollator(processor, use_images=model.config.use_images, use_map=model.config.use_map,
-                              map_object_classes=map_object_classes, max_frames=max_frames)
+    collate = EpisodeCollator(
+        processor,
+        use_images=model.config.use_images,
+        use_map=model.config.use_map,
+        map_object_classes=map_object_classes,
+        max_frames=max_frames,
+    )
     truth, preds = [], []
     for start in range(0, len(rows), batch_size):
         batch = collate([rows[i] for i in range(start, min(start + batch_size, len(rows)))])
@@ -93,8 +106,9 @@ def fit_baselines(train_actions: list[list[str]], orders: list[int]) -> list[His
     return [HistoryBaseline(k).fit(train_actions) for k in orders]
 
 
-def baseline_metrics(baselines: list[HistoryBaseline], actions: list[list[str]],
-                     max_frames: int | None = None) -> dict[str, dict[str, float]]:
+def baseline_metrics(
+    baselines: list[HistoryBaseline], actions: list[list[str]], max_frames: int | None = None
+) -> dict[str, dict[str, float]]:
     """accuracy / macro-F1 of each baseline on the (capped) action sequences of a split."""
     out = {}
     for b in baselines:
@@ -113,14 +127,22 @@ def _shuffled(n: int, seed: int) -> list[int]:
 
 
 def _batches(order: list[Any], size: int) -> list[list[Any]]:
-    full = [order[i:i + size] for i in range(0, len(order) - size + 1, size)]
+    full = [order[i : i + size] for i in range(0, len(order) - size + 1, size)]
     return full or ([order] if order else [])
 
 
 @torch.no_grad()
-def matching_accuracies(model: torch.nn.Module, processor: Any, rows: Any, *, pairs_per_batch: int = 64,
-                        episodes_per_batch: int = 3, max_frames: int = 21, seed: int = 0,
-                        mixed_precision: str = "bf16") -> dict[str, float]:
+def matching_accuracies(
+    model: torch.nn.Module,
+    processor: Any,
+    rows: Any,
+    *,
+    pairs_per_batch: int = 64,
+    episodes_per_batch: int = 3,
+    max_frames: int = 21,
+    seed: int = 0,
+    mixed_precision: str = "bf16",
+) -> dict[str, float]:
     """Table 1: I2A among the unique actions of batches of `pairs_per_batch` pairs; T2I (triple-stage models)
     in batches of `episodes_per_batch` episodes capped at `max_frames` frames. Fractions in [0, 1]."""
     model.eval()
@@ -147,8 +169,9 @@ def matching_accuracies(model: torch.nn.Module, processor: Any, rows: Any, *, pa
     result["i2a_accuracy"] = correct / total
     result["i2a_pairs"] = int(total)
     if stage == "triple":
-        collate_ep = EpisodeCollator(processor, use_images=True, use_map=False, max_frames=max_frames,
-                                     with_labels=False)
+        collate_ep = EpisodeCollator(
+            processor, use_images=True, use_map=False, max_frames=max_frames, with_labels=False
+        )
         correct = total = 0.0
         for batch_rows in _batches(_shuffled(len(rows), seed), episodes_per_batch):
             batch = collate_ep([rows[int(i)] for i in batch_rows])
@@ -167,40 +190,65 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if not cfg.model_path:
         raise CheckpointError("model_path is not set")
     kind, model, processor, train_cfg = load_model(cfg.model_path)
-    classes = tuple(cfg.map_object_classes if cfg.map_object_classes is not None
-                    else train_cfg.get("map_object_classes", []))
+    classes = tuple(
+        cfg.map_object_classes
+        if cfg.map_object_classes is not None
+        else train_cfg.get("map_object_classes", [])
+    )
     out = Path(cfg.output_dir)
     results: dict[str, Any] = {}
     baselines = None
     if kind == "action":
-        train_rows = load_rows(cfg.data_source, cfg.train_split, annotations="all",
-                               max_episodes=cfg.max_train_episodes)
+        train_rows = load_rows(
+            cfg.data_source, cfg.train_split, annotations="all", max_episodes=cfg.max_train_episodes
+        )
         train_actions = [a for a in train_rows["actions"] if a]
         if not train_actions:
-            raise ValueError(f"{cfg.data_source} split {cfg.train_split!r} has no actions to fit baselines on")
+            raise ValueError(
+                f"{cfg.data_source} split {cfg.train_split!r} has no actions to fit baselines on"
+            )
         baselines = fit_baselines(train_actions, cfg.baseline_orders)
     for split in cfg.splits:
         rows = load_rows(cfg.data_source, split, annotations=cfg.annotations, max_episodes=cfg.max_episodes)
         if len(rows) == 0:
             raise ValueError(f"{cfg.data_source} split {split!r} is empty")
         if kind == "pretraining":
-            results[split] = {"matching": matching_accuracies(
-                model, processor, rows, pairs_per_batch=cfg.pairs_per_batch,
-                episodes_per_batch=cfg.episodes_per_batch, max_frames=cfg.matching_max_frames, seed=cfg.seed,
-                mixed_precision=cfg.mixed_precision)}
+            results[split] = {
+                "matching": matching_accuracies(
+                    model,
+                    processor,
+                    rows,
+                    pairs_per_batch=cfg.pairs_per_batch,
+                    episodes_per_batch=cfg.episodes_per_batch,
+                    max_frames=cfg.matching_max_frames,
+                    seed=cfg.seed,
+                    mixed_precision=cfg.mixed_precision,
+                )
+            }
             continue
         if any(len(a) == 0 for a in rows["actions"]):
-            raise ValueError(f"{cfg.data_source} split {split!r} has episodes without actions: teacher-forced "
-                             "evaluation needs the expert actions (use `liam predict` for test splits)")
+            raise ValueError(
+                f"{cfg.data_source} split {split!r} has episodes without actions: teacher-forced "
+                "evaluation needs the expert actions (use `liam predict` for test splits)"
+            )
         y_true, y_pred = teacher_forced_predictions(
-            model, processor, rows, batch_size=cfg.batch_size, map_object_classes=classes,
-            max_frames=cfg.max_frames, mixed_precision=cfg.mixed_precision)
+            model,
+            processor,
+            rows,
+            batch_size=cfg.batch_size,
+            map_object_classes=classes,
+            max_frames=cfg.max_frames,
+            mixed_precision=cfg.mixed_precision,
+        )
         m = action_metrics(y_true, y_pred)
         m["baselines"] = baseline_metrics(baselines, list(rows["actions"]), cfg.max_frames)
         m["num_episodes"] = len(rows)
         if cfg.confusion_matrix:
-            png = save_confusion_matrix(confusion_matrix(y_true, y_pred), out / f"confusion_{split}.png",
-                                        title=f"{split}: confusion matrix (row-normalised)")
+            png = save_confusion_matrix(
+                confusion_matrix(y_true, y_pred),
+                out / f"confusion_{split}.png",
+                title=f"{split}: confusion matrix (row-normalised)",
+            )
             m["confusion_matrix_png"] = png.name
         results[split] = m
     write_results(results, out)
@@ -222,10 +270,15 @@ def predict(cfg: PredictConfig) -> dict[str, list[str]]:
         raise CheckpointError("model_path is not set")
     kind, model, processor, train_cfg = load_model(cfg.model_path)
     if kind != "action":
-        raise CheckpointError(f"{cfg.model_path} is a pre-training model; `liam predict` needs a trained "
-                              "LiamForActionPrediction (the output of `liam train`)")
-    classes = tuple(cfg.map_object_classes if cfg.map_object_classes is not None
-                    else train_cfg.get("map_object_classes", []))
+        raise CheckpointError(
+            f"{cfg.model_path} is a pre-training model; `liam predict` needs a trained "
+            "LiamForActionPrediction (the output of `liam train`)"
+        )
+    classes = tuple(
+        cfg.map_object_classes
+        if cfg.map_object_classes is not None
+        else train_cfg.get("map_object_classes", [])
+    )
     rows = load_rows(cfg.data_source, cfg.split, annotations=cfg.annotations, max_episodes=cfg.max_episodes)
     if len(rows) == 0:
         raise ValueError(f"{cfg.data_source} split {cfg.split!r} is empty")
@@ -236,8 +289,10 @@ def predict(cfg: PredictConfig) -> dict[str, list[str]]:
         row = rows[i]
         frames = row["frames"]
         if model.config.use_images and not frames:
-            raise ValueError(f"episode {row['task_id']} has no frames but the model uses images "
-                             "(train with model.use_images=false for data without pixels)")
+            raise ValueError(
+                f"episode {row['task_id']} has no frames but the model uses images "
+                "(train with model.use_images=false for data without pixels)"
+            )
         agent.reset(instruction_of(row))
         done: list[str] = []
         for t in range(cfg.max_steps):

@@ -21,8 +21,10 @@ def _as_ids(values: Sequence[int] | np.ndarray, what: str) -> np.ndarray:
     arr = np.asarray(values, dtype=np.int64).reshape(-1)
     bad = arr[(arr < 0) | (arr >= NUM_REAL_ACTIONS)]
     if bad.size:
-        raise ValueError(f"{what} contains ids outside the 13 real actions (pad is {PAD_ACTION_ID}): "
-                         f"{sorted(set(bad.tolist()))[:10]}")
+        raise ValueError(
+            f"{what} contains ids outside the 13 real actions (pad is {PAD_ACTION_ID}): "
+            f"{sorted(set(bad.tolist()))[:10]}"
+        )
     return arr
 
 
@@ -51,9 +53,14 @@ def action_metrics(y_true: Sequence[int], y_pred: Sequence[int]) -> dict:
     f1 = np.divide(2 * precision * recall, denom, out=np.zeros_like(tp), where=denom > 0)
     present = (support > 0) | (predicted > 0)
     per_class = {
-        REAL_ACTIONS[i]: {"precision": float(precision[i]), "recall": float(recall[i]), "f1": float(f1[i]),
-                          "support": int(support[i])}
-        for i in range(NUM_REAL_ACTIONS) if present[i]
+        REAL_ACTIONS[i]: {
+            "precision": float(precision[i]),
+            "recall": float(recall[i]),
+            "f1": float(f1[i]),
+            "support": int(support[i]),
+        }
+        for i in range(NUM_REAL_ACTIONS)
+        if present[i]
     }
     return {
         "accuracy": float(tp.sum() / total),
@@ -82,8 +89,15 @@ def save_confusion_matrix(cm: np.ndarray, path: str | Path, title: str = "") -> 
     for i in range(cm.shape[0]):
         for j in range(cm.shape[1]):
             if cm[i, j]:
-                ax.text(j, i, str(int(cm[i, j])), ha="center", va="center", fontsize=6,
-                        color="white" if norm[i, j] > 0.5 else "black")
+                ax.text(
+                    j,
+                    i,
+                    str(int(cm[i, j])),
+                    ha="center",
+                    va="center",
+                    fontsize=6,
+                    color="white" if norm[i, j] > 0.5 else "black",
+                )
     ax.set_title(title or "confusion matrix (row-normalised, counts shown)")
     fig.colorbar(im, ax=ax, fraction=0.046)
     fig.tight_layout()

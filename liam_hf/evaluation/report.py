@@ -11,8 +11,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-F1_NOTE = ("Accuracy / macro-F1 (%), teacher-forced per step; macro-F1 averages the per-class F1 over the "
-           "real classes (12 actions + <<stop>>) that occur in truth or predictions.")
+F1_NOTE = (
+    "Accuracy / macro-F1 (%), teacher-forced per step; macro-F1 averages the per-class F1 over the "
+    "real classes (12 actions + <<stop>>) that occur in truth or predictions."
+)
 
 
 def _pct(x: float | None) -> str:
@@ -37,15 +39,23 @@ def results_table(results: dict[str, Any], model_name: str = "LIAM") -> str:
     if matching:
         if lines:
             lines.append("")
-        lines += [("Matching accuracy (%) (Table 1: I2A among the unique actions of batches of 64 pairs; T2I in "
-                   "batches of 3 episodes of at most 21 frames)."), "",
-                  "| split | I2A | T2I |", "|---|---:|---:|"]
+        lines += [
+            (
+                "Matching accuracy (%) (Table 1: I2A among the unique actions of batches of 64 pairs; T2I in "
+                "batches of 3 episodes of at most 21 frames)."
+            ),
+            "",
+            "| split | I2A | T2I |",
+            "|---|---:|---:|",
+        ]
         for s, m in matching.items():
             lines.append(f"| {s} | {_pct(m.get('i2a_accuracy'))} | {_pct(m.get('t2i_accuracy'))} |")
     return "\n".join(lines) + "\n"
 
 
-def write_results(results: dict[str, Any], output_dir: str | Path, model_name: str = "LIAM") -> tuple[Path, Path]:
+def write_results(
+    results: dict[str, Any], output_dir: str | Path, model_name: str = "LIAM"
+) -> tuple[Path, Path]:
     """Write results.json and results.md into `output_dir`; returns both paths."""
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -43,9 +43,17 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
-def write_checkpoint(run_dir: str | Path, step: int, save_fn: Callable[[Path], None], state: dict[str, Any],
-                     config: dict[str, Any], *, is_main: bool = True, barrier: Callable[[], None] = lambda: None,
-                     keep: int | None = None) -> Path:
+def write_checkpoint(
+    run_dir: str | Path,
+    step: int,
+    save_fn: Callable[[Path], None],
+    state: dict[str, Any],
+    config: dict[str, Any],
+    *,
+    is_main: bool = True,
+    barrier: Callable[[], None] = lambda: None,
+    keep: int | None = None,
+) -> Path:
     """Write checkpoint `step` atomically.
 
     `save_fn(tmp_dir)` is called on every process (it is `accelerator.save_state`, which writes per-process
@@ -96,8 +104,10 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
     if not path.is_dir():
         raise CheckpointError(f"checkpoint folder not found: {path}")
     if not (path / STATE_FILE).is_file() or not (path / CONFIG_FILE).is_file():
-        raise CheckpointError(f"{path} is not a complete liam checkpoint (no {STATE_FILE} / {CONFIG_FILE}); "
-                              "was it written by `liam train` / `liam pretrain`?")
+        raise CheckpointError(
+            f"{path} is not a complete liam checkpoint (no {STATE_FILE} / {CONFIG_FILE}); "
+            "was it written by `liam train` / `liam pretrain`?"
+        )
     state = json.loads((path / STATE_FILE).read_text(encoding="utf-8"))
     config = json.loads((path / CONFIG_FILE).read_text(encoding="utf-8"))
     return state, config
@@ -105,11 +115,32 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
 
 def check_resumable(saved: dict[str, Any], current: dict[str, Any], where: str) -> None:
     """Refuse a checkpoint written by a run of another stage or another model architecture."""
-    keys = ("stage", "model", "init_from", "map_object_classes", "seed", "batch_size",
-            "gradient_accumulation_steps", "learning_rate", "min_learning_rate", "warmup_steps", "max_steps",
-            "num_epochs", "train_split", "annotations", "max_episodes", "max_frames", "weight_decay")
-    diffs = [f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}" for k in keys
-             if saved.get(k) != current.get(k)]
+    keys = (
+        "stage",
+        "model",
+        "init_from",
+        "map_object_classes",
+        "seed",
+        "batch_size",
+        "gradient_accumulation_steps",
+        "learning_rate",
+        "min_learning_rate",
+        "warmup_steps",
+        "max_steps",
+        "num_epochs",
+        "train_split",
+        "annotations",
+        "max_episodes",
+        "max_frames",
+        "weight_decay",
+    )
+    diffs = [
+        f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}"
+        for k in keys
+        if saved.get(k) != current.get(k)
+    ]
     if diffs:
-        raise CheckpointError(f"checkpoint {where} comes from another model or run; resuming would not continue "
-                              "it exactly. Differences: " + "; ".join(diffs))
+        raise CheckpointError(
+            f"checkpoint {where} comes from another model or run; resuming would not continue "
+            "it exactly. Differences: " + "; ".join(diffs)
+        )

@@ -53,9 +53,18 @@ def episode_length(row: dict[str, Any], max_frames: int | None = None) -> int:
 class EpisodeCollator:
     """Rows -> model inputs for whole episodes (labels included when the rows have actions)."""
 
-    def __init__(self, processor: Any, *, use_images: bool = True, use_map: bool = True,
-                 map_object_classes: Sequence[str] = (), max_frames: int | None = None,
-                 features: Any = None, text_features: bool = True, with_labels: bool = True) -> None:
+    def __init__(
+        self,
+        processor: Any,
+        *,
+        use_images: bool = True,
+        use_map: bool = True,
+        map_object_classes: Sequence[str] = (),
+        max_frames: int | None = None,
+        features: Any = None,
+        text_features: bool = True,
+        with_labels: bool = True,
+    ) -> None:
         self.processor = processor
         self.use_images = use_images
         self.use_map = use_map
@@ -113,10 +122,18 @@ class PairCollator:
         if not isinstance(pixel_values, torch.Tensor):
             pixel_values = torch.as_tensor(np.asarray(pixel_values))
         pixel_values = pixel_values.reshape(len(samples), 2, *pixel_values.shape[1:])
-        actions = torch.tensor([[action_id(r["actions"][t], f"{r.get('task_id', '?')} step {t}"), PAD_ACTION_ID]
-                                for r, t in samples], dtype=torch.long)
-        return {"pixel_values": pixel_values, "action_ids": actions,
-                "step_mask": torch.ones(len(samples), 2, dtype=torch.long)}
+        actions = torch.tensor(
+            [
+                [action_id(r["actions"][t], f"{r.get('task_id', '?')} step {t}"), PAD_ACTION_ID]
+                for r, t in samples
+            ],
+            dtype=torch.long,
+        )
+        return {
+            "pixel_values": pixel_values,
+            "action_ids": actions,
+            "step_mask": torch.ones(len(samples), 2, dtype=torch.long),
+        }
 
 
 def pair_index(rows: Any, max_frames: int | None = None) -> list[tuple[int, int]]:

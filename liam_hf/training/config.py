@@ -23,12 +23,27 @@ STAGES = ("image-action", "triple", "train")
 
 #: The authors' settings per stage (DESIGN 5.1); a config file or an option overrides them.
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
-    "image-action": {"learning_rate": 5e-4, "min_learning_rate": 0.0, "weight_decay": 0.2, "batch_size": 64,
-                     "num_epochs": 10},
-    "triple": {"learning_rate": 5e-4, "min_learning_rate": 0.0, "weight_decay": 0.2, "batch_size": 3,
-               "num_epochs": 10},
-    "train": {"learning_rate": 1e-4, "min_learning_rate": 1e-5, "weight_decay": 0.01, "batch_size": 16,
-              "num_epochs": 21},
+    "image-action": {
+        "learning_rate": 5e-4,
+        "min_learning_rate": 0.0,
+        "weight_decay": 0.2,
+        "batch_size": 64,
+        "num_epochs": 10,
+    },
+    "triple": {
+        "learning_rate": 5e-4,
+        "min_learning_rate": 0.0,
+        "weight_decay": 0.2,
+        "batch_size": 3,
+        "num_epochs": 10,
+    },
+    "train": {
+        "learning_rate": 1e-4,
+        "min_learning_rate": 1e-5,
+        "weight_decay": 0.01,
+        "batch_size": 16,
+        "num_epochs": 21,
+    },
 }
 
 
@@ -50,10 +65,14 @@ class TrainConfig:
     """`liam pretrain --stage image-action|triple` and `liam train` (DESIGN 5.1)."""
 
     stage: Literal["image-action", "triple", "train"] = _help("training stage", default="train")
-    data_source: str | None = _help("ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None)
+    data_source: str | None = _help(
+        "ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None
+    )
     output_dir: str = _help("run folder: checkpoints, logs, final model", default="outputs/run")
     train_split: str = _help("split to train on", default="train")
-    annotations: Literal["all", "first"] = _help("rows per trial: every annotation or the first", default="all")
+    annotations: Literal["all", "first"] = _help(
+        "rows per trial: every annotation or the first", default="all"
+    )
     max_episodes: int | None = _help("use at most this many rows (quick runs)", default=None)
     max_frames: int | None = _help("cap episodes at this many steps (None: no cap)", default=None)
     streaming: bool = _help("stream the dataset (IterableDataset) instead of loading it", default=False)
@@ -62,14 +81,20 @@ class TrainConfig:
     model: dict[str, Any] = _help("LiamConfig overrides, e.g. clip_model_name, use_map", default_factory=dict)
     init_from: str | None = _help(
         "start from this model folder (a pre-training output for `train`; a pre-training output to "
-        "continue for `pretrain`)", default=None)
+        "continue for `pretrain`)",
+        default=None,
+    )
     feature_cache: str | None = _help(
         "feature-cache folder for frozen CLIP in `train` (default: <output_dir>/feature_cache, used when its "
-        "fingerprint matches)", default=None)
+        "fingerprint matches)",
+        default=None,
+    )
     use_feature_cache: Literal["auto", "always", "never"] = _help(
-        "auto: build/use the cache when CLIP is frozen; always: error if it cannot be used", default="auto")
-    batch_size: int | None = _help("per-process micro-batch (pairs for image-action, episodes otherwise)",
-                                   default=None)
+        "auto: build/use the cache when CLIP is frozen; always: error if it cannot be used", default="auto"
+    )
+    batch_size: int | None = _help(
+        "per-process micro-batch (pairs for image-action, episodes otherwise)", default=None
+    )
     gradient_accumulation_steps: int = _help("micro-batches per optimisation step", default=1)
     learning_rate: float | None = _help("peak AdamW learning rate", default=None)
     min_learning_rate: float | None = _help("learning rate at the end of the cosine schedule", default=None)
@@ -81,8 +106,9 @@ class TrainConfig:
     max_grad_norm: float | None = _help("clip gradients to this norm (None: no clipping)", default=1.0)
     num_epochs: int | None = _help("epochs (ignored when max_steps is set)", default=None)
     max_steps: int | None = _help("optimisation steps in total (overrides num_epochs)", default=None)
-    mixed_precision: Literal["no", "bf16", "fp16"] = _help("autocast precision (bf16 is fast on AMX CPUs)",
-                                                          default="bf16")
+    mixed_precision: Literal["no", "bf16", "fp16"] = _help(
+        "autocast precision (bf16 is fast on AMX CPUs)", default="bf16"
+    )
     seed: int = _help("random seed (data order, dropout, init)", default=0)
     save_steps: int = _help("write a checkpoint every N optimisation steps (0: only at the end)", default=500)
     save_total_limit: int | None = _help("keep at most this many checkpoints", default=2)
@@ -92,11 +118,15 @@ class TrainConfig:
     resume: str | None = _help("resume from a checkpoint folder, or 'latest' in output_dir", default=None)
     stop_after_steps: int | None = _help(
         "stop (after checkpointing) once this many steps are done, leaving the schedule as for max_steps; "
-        "for interrupted-run tests", default=None)
+        "for interrupted-run tests",
+        default=None,
+    )
 
     def resolved(self) -> TrainConfig:
         """A copy with the stage defaults filled in where a field is None."""
-        out = dataclasses.replace(self, model=dict(self.model), map_object_classes=list(self.map_object_classes))
+        out = dataclasses.replace(
+            self, model=dict(self.model), map_object_classes=list(self.map_object_classes)
+        )
         for key, value in STAGE_DEFAULTS[self.stage].items():
             if getattr(out, key) is None:
                 setattr(out, key, value)
@@ -108,20 +138,27 @@ class EvalConfig:
     """`liam evaluate`: teacher-forced metrics, baselines and (for pre-training models) Table 1 accuracies."""
 
     model_path: str | None = _help("saved model folder (train or pretrain output)", default=None)
-    data_source: str | None = _help("ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None)
+    data_source: str | None = _help(
+        "ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None
+    )
     splits: list[str] = _help("splits to evaluate", default_factory=lambda: ["valid_seen", "valid_unseen"])
     train_split: str = _help("split the action-history baselines are fitted on", default="train")
-    annotations: Literal["all", "first"] = _help("rows per trial (DESIGN 5.3: one per trial)", default="first")
+    annotations: Literal["all", "first"] = _help(
+        "rows per trial (DESIGN 5.3: one per trial)", default="first"
+    )
     max_episodes: int | None = _help("evaluate at most this many rows per split", default=None)
     max_train_episodes: int | None = _help("fit the baselines on at most this many train rows", default=None)
-    output_dir: str = _help("where results.json, results.md and the confusion matrices go",
-                            default="outputs/eval")
+    output_dir: str = _help(
+        "where results.json, results.md and the confusion matrices go", default="outputs/eval"
+    )
     batch_size: int = _help("episodes per forward pass", default=8)
     mixed_precision: Literal["no", "bf16", "fp16"] = _help("autocast precision", default="bf16")
-    baseline_orders: list[int] = _help("history lengths of the action-history baselines (1 = bigram)",
-                                       default_factory=lambda: [1, 3, 5])
+    baseline_orders: list[int] = _help(
+        "history lengths of the action-history baselines (1 = bigram)", default_factory=lambda: [1, 3, 5]
+    )
     map_object_classes: list[str] | None = _help(
-        "object map channels (None: as saved with the model's training config)", default=None)
+        "object map channels (None: as saved with the model's training config)", default=None
+    )
     max_frames: int | None = _help("cap episodes at this many steps", default=None)
     pairs_per_batch: int = _help("I2A matching: pairs per batch (Table 1: 64)", default=64)
     episodes_per_batch: int = _help("T2I matching: episodes per batch (Table 1: 3)", default=3)
@@ -135,14 +172,17 @@ class PredictConfig:
     """`liam predict`: roll the agent out on episodes without a plan, its own actions fed back."""
 
     model_path: str | None = _help("saved LiamForActionPrediction folder", default=None)
-    data_source: str | None = _help("ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None)
+    data_source: str | None = _help(
+        "ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id", default=None
+    )
     split: str = _help("split to predict", default="tests_seen")
     annotations: Literal["all", "first"] = _help("rows per trial", default="first")
     max_episodes: int | None = _help("predict at most this many rows", default=None)
     max_steps: int = _help("stop an episode after this many actions", default=200)
     output: str = _help("JSON file: {task_id: [action, ...]}", default="outputs/predictions.json")
-    map_object_classes: list[str] | None = _help("object map channels (None: as saved with the model)",
-                                                 default=None)
+    map_object_classes: list[str] | None = _help(
+        "object map channels (None: as saved with the model)", default=None
+    )
 
 
 @dataclass
@@ -151,7 +191,9 @@ class PushConfig:
 
     model_path: str | None = _help("saved model folder", default=None)
     repo_id: str | None = _help("Hub repository id, e.g. user/liam-vit-b-32", default=None)
-    results: str | None = _help("results.json from `liam evaluate` (its table goes into the card)", default=None)
+    results: str | None = _help(
+        "results.json from `liam evaluate` (its table goes into the card)", default=None
+    )
     dry_run: bool = _help("write the folder that would be uploaded instead of uploading", default=False)
     dry_run_dir: str = _help("where --dry-run writes the folder", default="outputs/push")
     private: bool = _help("create the repository as private", default=False)
@@ -172,15 +214,20 @@ class DemoConfig:
     train_steps: int = _help("end-to-end optimisation steps", default=2000)
     train_batch_size: int = _help("end-to-end episodes per batch", default=8)
     train_learning_rate: float = _help("end-to-end peak learning rate (cosine to a tenth)", default=1e-3)
-    use_map: bool = _help("give the end-to-end model the semantic maps (slower: a conv over 60x60 per step)",
-                          default=False)
+    use_map: bool = _help(
+        "give the end-to-end model the semantic maps (slower: a conv over 60x60 per step)", default=False
+    )
     mixed_precision: Literal["no", "bf16", "fp16"] = _help("autocast precision", default="bf16")
     progress_bar: bool = _help("show progress bars", default=True)
 
 
 CONFIG_CLASSES: dict[str, type] = {
-    "train": TrainConfig, "pretrain": TrainConfig, "evaluate": EvalConfig, "predict": PredictConfig,
-    "push": PushConfig, "demo": DemoConfig,
+    "train": TrainConfig,
+    "pretrain": TrainConfig,
+    "evaluate": EvalConfig,
+    "predict": PredictConfig,
+    "push": PushConfig,
+    "demo": DemoConfig,
 }
 
 
@@ -246,8 +293,9 @@ def _liam_config_defaults() -> dict[str, Any]:
         from liam_hf.modeling.configuration_liam import LiamConfig
 
         params = inspect.signature(LiamConfig.__init__).parameters.values()
-        _MODEL_DEFAULTS = {p.name: p.default for p in params
-                           if p.name != "self" and p.kind is p.POSITIONAL_OR_KEYWORD}
+        _MODEL_DEFAULTS = {
+            p.name: p.default for p in params if p.name != "self" and p.kind is p.POSITIONAL_OR_KEYWORD
+        }
     return _MODEL_DEFAULTS
 
 
@@ -263,8 +311,10 @@ def check_model_overrides(model: dict[str, Any], where: str = "config") -> None:
         return
     for key, value in model.items():
         if key not in defaults:
-            raise ConfigError(f"unknown model option {key!r} in {where}; LiamConfig has: "
-                              f"{sorted(k for k in defaults if not k.startswith('_'))}")
+            raise ConfigError(
+                f"unknown model option {key!r} in {where}; LiamConfig has: "
+                f"{sorted(k for k in defaults if not k.startswith('_'))}"
+            )
         default = defaults[key]
         if key in _FREE_MODEL_KEYS or default is None or value is None:
             continue
@@ -277,8 +327,10 @@ def check_model_overrides(model: dict[str, Any], where: str = "config") -> None:
         else:
             ok = isinstance(value, type(default))
         if not ok:
-            raise ConfigError(f"model option {key!r} in {where} must be {type(default).__name__} "
-                              f"(like its default {default!r}), got {value!r}")
+            raise ConfigError(
+                f"model option {key!r} in {where} must be {type(default).__name__} "
+                f"(like its default {default!r}), got {value!r}"
+            )
 
 
 # --- loading -------------------------------------------------------------------------------------------
@@ -321,8 +373,10 @@ def build_config(cls: type, values: dict[str, Any], where: str = "config") -> An
         raise ConfigError(f"unknown key(s) {unknown} in {where}; {cls.__name__} fields: {sorted(types_)}")
     for key, value in values.items():
         if not check_type(value, types_[key]):
-            raise ConfigError(f"{key!r} in {where} must be {_type_name(types_[key])}, got {value!r} "
-                              f"({type(value).__name__})")
+            raise ConfigError(
+                f"{key!r} in {where} must be {_type_name(types_[key])}, got {value!r} "
+                f"({type(value).__name__})"
+            )
         if isinstance(value, tuple):
             values[key] = list(value)
     if "model" in values:

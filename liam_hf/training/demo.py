@@ -41,9 +41,18 @@ DEMO_MODEL: dict[str, Any] = {
 def _stage_config(cfg: DemoConfig, stage: str, out: Path, data: Path, **values: Any) -> TrainConfig:
     model = copy.deepcopy(DEMO_MODEL)
     model.update(values.pop("model", {}))
-    base = {"stage": stage, "data_source": str(data), "output_dir": str(out), "model": model,
-            "seed": cfg.seed, "mixed_precision": cfg.mixed_precision, "progress_bar": cfg.progress_bar,
-            "save_steps": 0, "logging_steps": 10, "warmup_steps": 5}
+    base = {
+        "stage": stage,
+        "data_source": str(data),
+        "output_dir": str(out),
+        "model": model,
+        "seed": cfg.seed,
+        "mixed_precision": cfg.mixed_precision,
+        "progress_bar": cfg.progress_bar,
+        "save_steps": 0,
+        "logging_steps": 10,
+        "warmup_steps": 5,
+    }
     base.update(values)
     return load_config(TrainConfig, overrides=base)
 
@@ -69,12 +78,26 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     t = time.perf_counter()
     if not (data / "json_2.1.0" / "train").is_dir():
-        generate_synthetic_alfred(data, num_train=cfg.num_train, num_valid=cfg.num_valid, seed=cfg.seed,
-                                  num_floor_plans=cfg.num_floor_plans, overwrite=True)
+        generate_synthetic_alfred(
+            data,
+            num_train=cfg.num_train,
+            num_valid=cfg.num_valid,
+            seed=cfg.seed,
+            num_floor_plans=cfg.num_floor_plans,
+            overwrite=True,
+        )
     lap("synthetic data", t)
 
-    ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data,
-                           batch_size=64, max_steps=cfg.image_action_steps, learning_rate=1e-3, weight_decay=0.2)
+    ia_cfg = _stage_config(
+        cfg,
+        "image-action",
+        out / "pretrain_image_action",
+        data,
+        batch_size=64,
+        max_steps=cfg.image_action_steps,
+        learning_rate=1e-3,
+        weight_decay=0.2,
+    )
     valid = load_rows(str(data), "valid_seen", annotations="first")
 
     t = time.perf_counter()
@@ -89,9 +112,20 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     ia = train(ia_cfg)
     lap("pre-training, image-action", t)
     t = time.perf_counter()
-    tri = train(_stage_config(cfg, "triple", out / "pretrain_triple", data, batch_size=3,
-                              max_steps=cfg.triple_steps, learning_rate=5e-4, weight_decay=0.2, max_frames=32,
-                              init_from=str(ia)))
+    tri = train(
+        _stage_config(
+            cfg,
+            "triple",
+            out / "pretrain_triple",
+            data,
+            batch_size=3,
+            max_steps=cfg.triple_steps,
+            learning_rate=5e-4,
+            weight_decay=0.2,
+            max_frames=32,
+            init_from=str(ia),
+        )
+    )
     lap("pre-training, triple", t)
     t = time.perf_counter()
     for name, path in (("image-action", ia), ("triple", tri)):
@@ -102,27 +136,60 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     lap("matching accuracies", t)
 
     t = time.perf_counter()
-    e2e = train(_stage_config(cfg, "train", out / "train", data, batch_size=cfg.train_batch_size,
-                              max_steps=cfg.train_steps, learning_rate=cfg.train_learning_rate,
-                              min_learning_rate=cfg.train_learning_rate / 10, weight_decay=0.01,
-                              init_from=str(tri), model={"use_map": cfg.use_map}))
+    e2e = train(
+        _stage_config(
+            cfg,
+            "train",
+            out / "train",
+            data,
+            batch_size=cfg.train_batch_size,
+            max_steps=cfg.train_steps,
+            learning_rate=cfg.train_learning_rate,
+            min_learning_rate=cfg.train_learning_rate / 10,
+            weight_decay=0.01,
+            init_from=str(tri),
+            model={"use_map": cfg.use_map},
+        )
+    )
     lap("end-to-end training", t)
 
     t = time.perf_counter()
-    results = evaluate(load_config(EvalConfig, overrides={
-        "model_path": str(e2e), "data_source": str(data), "splits": ["valid_seen", "valid_unseen"],
-        "output_dir": str(out / "results"), "mixed_precision": cfg.mixed_precision}))
+    results = evaluate(
+        load_config(
+            EvalConfig,
+            overrides={
+                "model_path": str(e2e),
+                "data_source": str(data),
+                "splits": ["valid_seen", "valid_unseen"],
+                "output_dir": str(out / "results"),
+                "mixed_precision": cfg.mixed_precision,
+            },
+        )
+    )
     lap("evaluation", t)
     beats = {}
     for split in ("valid_seen", "valid_unseen"):
         r = results[split]
-        beats[split] = all(r["accuracy"] > b["accuracy"] and r["macro_f1"] > b["macro_f1"]
-                           for b in r["baselines"].values())
-    summary = {"wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timings,
-               "matching_valid_seen": matching, "beats_every_baseline": beats}
+        beats[split] = all(
+            r["accuracy"] > b["accuracy"] and r["macro_f1"] > b["macro_f1"] for b in r["baselines"].values()
+        )
+    summary = {
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+        "timings_s": timings,
+        "matching_valid_seen": matching,
+        "beats_every_baseline": beats,
+    }
     (out / "results" / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    matching_md = ["", ("Matching accuracy (%) on valid_seen (Table 1 protocol: I2A in batches of 64 pairs, T2I in "
-                        "batches of 3 episodes of at most 21 frames):"), "", "| model | I2A | T2I |", "|---|---:|---:|"]
+    matching_md = [
+        "",
+        (
+            "Matching accuracy (%) on valid_seen (Table 1 protocol: I2A in batches of 64 pairs, T2I in "
+            "batches of 3 episodes of at most 21 frames):"
+        ),
+        "",
+        "| model | I2A | T2I |",
+        "|---|---:|---:|",
+    ]
     for name, m in matching.items():
         t2i = f"{100 * m['t2i_accuracy']:.2f}" if "t2i_accuracy" in m else "-"
         matching_md.append(f"| {name} | {100 * m['i2a_accuracy']:.2f} | {t2i} |")

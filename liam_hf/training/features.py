@@ -31,8 +31,9 @@ def cache_dir_for(cfg: Any, fingerprint: str, granularity: str) -> Path:
     return Path(cfg.output_dir) / "feature_cache" / f"{cfg.train_split}-{fingerprint[:16]}-{granularity}"
 
 
-def feature_lookup(cfg: Any, model: Any, processor: Any, rows: Any, accelerator: Any,
-                   expected_passes: float | None = None) -> Any:
+def feature_lookup(
+    cfg: Any, model: Any, processor: Any, rows: Any, accelerator: Any, expected_passes: float | None = None
+) -> Any:
     """A FeatureLookup serving the rows' text and frame features, or None to compute them on the fly."""
     import torch
 
@@ -49,7 +50,9 @@ def feature_lookup(cfg: Any, model: Any, processor: Any, rows: Any, accelerator:
         return None
     if not getattr(model.config, "freeze_clip", True):
         if cfg.use_feature_cache == "always":
-            raise ValueError("use_feature_cache=always but model.freeze_clip=false (cached features would go stale)")
+            raise ValueError(
+                "use_feature_cache=always but model.freeze_clip=false (cached features would go stale)"
+            )
         return None
     fingerprint = model.clip_fingerprint()
     granularity = model.config.language_granularity
@@ -67,8 +70,11 @@ def feature_lookup(cfg: Any, model: Any, processor: Any, rows: Any, accelerator:
 
     exists = usable()  # a named cache of another backbone raises here, naming both fingerprints
     if not exists:
-        build = cfg.use_feature_cache == "always" or cfg.feature_cache is not None or (
-            expected_passes is not None and expected_passes >= 2)
+        build = (
+            cfg.use_feature_cache == "always"
+            or cfg.feature_cache is not None
+            or (expected_passes is not None and expected_passes >= 2)
+        )
         if not build:
             logger.info("no matching feature cache for %s: computing CLIP features on the fly", path)
             return None
@@ -78,11 +84,21 @@ def feature_lookup(cfg: Any, model: Any, processor: Any, rows: Any, accelerator:
                 model.to(accelerator.device)
                 logger.info("building the feature cache %s (%d rows)", path, len(keys))
                 path.parent.mkdir(parents=True, exist_ok=True)
-                build_feature_cache(rows, model, processor, path, granularity=granularity, device=accelerator.device,
-                                    autocast_dtype=dtype, overwrite=True)
+                build_feature_cache(
+                    rows,
+                    model,
+                    processor,
+                    path,
+                    granularity=granularity,
+                    device=accelerator.device,
+                    autocast_dtype=dtype,
+                    overwrite=True,
+                )
     lookup = FeatureLookup(load_feature_cache(path, fingerprint, granularity=granularity))
     missing = [k for k in keys if k not in lookup.index]
     if missing:
-        raise ValueError(f"feature cache {path} lacks {len(missing)} training rows (e.g. {missing[0]}); "
-                         "delete it or pass --use_feature_cache never")
+        raise ValueError(
+            f"feature cache {path} lacks {len(missing)} training rows (e.g. {missing[0]}); "
+            "delete it or pass --use_feature_cache never"
+        )
     return lookup

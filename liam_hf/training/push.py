@@ -43,10 +43,19 @@ def push(cfg: PushConfig) -> Any:
             raise ConfigError(f"results file not found: {path}")
         raw = json.loads(path.read_text(encoding="utf-8"))
         results = card_results(raw)
-        description = ("LIAM (language-image-action-map Transformer for ALFRED), trained with liam-hf.\n\n"
-                       "## Results\n\n" + results_table(raw))
-    out = push_to_hub(model, processor, cfg.repo_id, results,
-                      dry_run_dir=cfg.dry_run_dir if cfg.dry_run else None,
-                      commit_message=cfg.commit_message, private=cfg.private, description=description)
+        description = (
+            "LIAM (language-image-action-map Transformer for ALFRED), trained with liam-hf.\n\n"
+            "## Results\n\n" + results_table(raw)
+        )
+    out = push_to_hub(
+        model,
+        processor,
+        cfg.repo_id,
+        results,
+        dry_run_dir=cfg.dry_run_dir if cfg.dry_run else None,
+        commit_message=cfg.commit_message,
+        private=cfg.private,
+        description=description,
+    )
     print(f"wrote {out}" if cfg.dry_run else f"pushed to {cfg.repo_id}: {out}")
     return out

@@ -61,8 +61,10 @@ def read_model_folder(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} is not a saved model folder (no config.json)")
     cfg = json.loads(cfg_file.read_text(encoding="utf-8"))
     if cfg.get("model_type") != "liam":
-        raise CheckpointError(f"{path} holds a {cfg.get('model_type')!r} model ({cfg.get('architectures')}), "
-                              "not a LIAM model (model_type 'liam')")
+        raise CheckpointError(
+            f"{path} holds a {cfg.get('model_type')!r} model ({cfg.get('architectures')}), "
+            "not a LIAM model (model_type 'liam')"
+        )
     return cfg
 
 
@@ -89,14 +91,18 @@ def build_model(cfg: TrainConfig) -> tuple[torch.nn.Module, Any]:
         saved = read_model_folder(cfg.init_from)
         clip_cfg = kwargs.pop("clip_model_config", None)
         if clip_cfg is not None and clip_cfg != saved.get("clip_model_config"):
-            raise CheckpointError(f"init_from={cfg.init_from} has another CLIP architecture than "
-                                  "model.clip_model_config; drop clip_model_config or start from scratch")
+            raise CheckpointError(
+                f"init_from={cfg.init_from} has another CLIP architecture than "
+                "model.clip_model_config; drop clip_model_config or start from scratch"
+            )
     if cfg.stage in ("image-action", "triple"):
         kwargs["pretraining_stage"] = cfg.stage
         if cfg.init_from:
             if model_kind(cfg.init_from) != "pretraining":
-                raise CheckpointError(f"init_from={cfg.init_from} is an action-prediction model; pre-training "
-                                      "continues from a LiamForContrastivePretraining folder")
+                raise CheckpointError(
+                    f"init_from={cfg.init_from} is an action-prediction model; pre-training "
+                    "continues from a LiamForContrastivePretraining folder"
+                )
             model = LiamForContrastivePretraining.from_pretrained(cfg.init_from, **kwargs)
         else:
             model = LiamForContrastivePretraining.from_open_clip(name, pretrained=pretrained, **kwargs)
@@ -116,8 +122,14 @@ def build_model(cfg: TrainConfig) -> tuple[torch.nn.Module, Any]:
 # --- data --------------------------------------------------------------------------------------------------
 
 
-def load_rows(source: str | None, split: str, *, annotations: str = "all", streaming: bool = False,
-              max_episodes: int | None = None) -> Any:
+def load_rows(
+    source: str | None,
+    split: str,
+    *,
+    annotations: str = "all",
+    streaming: bool = False,
+    max_episodes: int | None = None,
+) -> Any:
     """`load_alfred` rows with frames left undecoded (decoded per batch), capped at `max_episodes`."""
     import datasets
 
@@ -152,17 +164,24 @@ def check_rows(rows: Any, cfg: TrainConfig, where: str) -> None:
         num_frames = [len(first["frames"])]
     missing = sum(1 for a in actions if len(a) == 0)
     if missing:
-        raise DataError(f"{where}: {missing} of {len(actions)} episodes have no actions (a split without a plan, "
-                        "e.g. tests_seen?); training needs expert actions")
+        raise DataError(
+            f"{where}: {missing} of {len(actions)} episodes have no actions (a split without a plan, "
+            "e.g. tests_seen?); training needs expert actions"
+        )
     needs_frames = cfg.stage != "train" or cfg.model.get("use_images", True)
     if needs_frames:
         if num_frames is None:
             num_frames = frame_counts(rows)
         short = sum(1 for n, a in zip(num_frames, actions) if n < len(a))
         if short:
-            hint = (" set model.use_images=false to train without pixels" if cfg.stage == "train"
-                    else " pre-training needs frames")
-            raise DataError(f"{where}: {short} of {len(actions)} episodes have fewer frames than actions;{hint}")
+            hint = (
+                " set model.use_images=false to train without pixels"
+                if cfg.stage == "train"
+                else " pre-training needs frames"
+            )
+            raise DataError(
+                f"{where}: {short} of {len(actions)} episodes have fewer frames than actions;{hint}"
+            )
 
 
 def frame_counts(rows: Any) -> list[int]:
@@ -185,7 +204,12 @@ class BatchPlan:
         if not units:
             raise DataError("no training samples")
         self.units = list(units)
-        self.batch_size, self.accumulation, self.world_size, self.seed = batch_size, accumulation, world_size, seed
+        self.batch_size, self.accumulation, self.world_size, self.seed = (
+            batch_size,
+            accumulation,
+            world_size,
+            seed,
+        )
         self.global_batch = batch_size * accumulation * world_size
         self.steps_per_epoch = max(1, math.ceil(len(self.units) / self.global_batch))
         self._perm: tuple[int, np.ndarray] | None = None
@@ -207,8 +231,9 @@ class BatchPlan:
 class _PlanDataset(torch.utils.data.Dataset):
     """Item k = the collated micro-batch k of this rank, counting from `start_step` (for DataLoader workers)."""
 
-    def __init__(self, plan: BatchPlan, rows: Any, collate: Any, rank: int, start_step: int, end_step: int,
-                 pairs: bool) -> None:
+    def __init__(
+        self, plan: BatchPlan, rows: Any, collate: Any, rank: int, start_step: int, end_step: int, pairs: bool
+    ) -> None:
         self.plan, self.rows, self.collate, self.rank = plan, rows, collate, rank
         self.start, self.end, self.pairs = start_step, end_step, pairs
 
@@ -223,8 +248,9 @@ class _PlanDataset(torch.utils.data.Dataset):
         return self.collate([self.rows[int(i)] for i in units])
 
 
-def _stream_micro_batches(rows: Any, collate: Any, batch_size: int, pairs: bool, max_frames: int | None,
-                          skip: int) -> Iterator[dict[str, torch.Tensor]]:
+def _stream_micro_batches(
+    rows: Any, collate: Any, batch_size: int, pairs: bool, max_frames: int | None, skip: int
+) -> Iterator[dict[str, torch.Tensor]]:
     """Micro-batches from this node's share of a stream, epoch after epoch, skipping the first `skip`."""
     epoch, produced = 0, 0
     while True:
@@ -234,8 +260,15 @@ def _stream_micro_batches(rows: Any, collate: Any, batch_size: int, pairs: bool,
         empty = True
         for row in rows:
             empty = False
-            units = ([(row, t) for t in range(episode_length(row, max_frames) - 1)
-                      if row["actions"][t] != "<<stop>>"] if pairs else [row])
+            units = (
+                [
+                    (row, t)
+                    for t in range(episode_length(row, max_frames) - 1)
+                    if row["actions"][t] != "<<stop>>"
+                ]
+                if pairs
+                else [row]
+            )
             for u in units:
                 buf.append(u)
                 if len(buf) == batch_size:
@@ -268,17 +301,21 @@ def action_loss_sums(outputs: Any, batch: dict[str, torch.Tensor], config: Any) 
     labels = batch["labels"]
     logits = outputs.action_logits.float()
     a_mask = labels != -100
-    out = {"action_sum": F.cross_entropy(logits.flatten(0, 1), labels.flatten(), ignore_index=-100,
-                                         reduction="sum"),
-           "action_n": a_mask.sum()}
+    out = {
+        "action_sum": F.cross_entropy(
+            logits.flatten(0, 1), labels.flatten(), ignore_index=-100, reduction="sum"
+        ),
+        "action_n": a_mask.sum(),
+    }
     obj = batch.get("object_labels")
     if obj is not None and config.object_loss_weight:
         o_mask = obj != -100
         if config.object_loss_steps == "interaction":
             o_mask &= (labels >= INTERACTION_IDS[0]) & (labels <= INTERACTION_IDS[1])
         target = torch.where(o_mask, obj, torch.full_like(obj, -100))
-        out["object_sum"] = F.cross_entropy(outputs.object_logits.float().flatten(0, 1), target.flatten(),
-                                            ignore_index=-100, reduction="sum")
+        out["object_sum"] = F.cross_entropy(
+            outputs.object_logits.float().flatten(0, 1), target.flatten(), ignore_index=-100, reduction="sum"
+        )
         out["object_n"] = o_mask.sum()
     if outputs.progress is not None and config.progress_loss_weight:
         step_mask = batch.get("step_mask")
@@ -292,7 +329,9 @@ def action_loss_sums(outputs: Any, batch: dict[str, torch.Tensor], config: Any) 
     return out
 
 
-def combine_losses(sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor], config: Any) -> torch.Tensor:
+def combine_losses(
+    sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor], config: Any
+) -> torch.Tensor:
     """L = CE_a + w_o CE_o + w_p MSE with each term's sum divided by the (global) count."""
     loss = sums["action_sum"] / counts["action_n"].clamp(min=1)
     if "object_sum" in sums:
@@ -320,8 +359,13 @@ def make_accelerator(cfg: TrainConfig) -> Any:
     # some parameters take no part in a given configuration (the no-pixels placeholder when frames are
     # given, ...): DDP must not wait for their gradients
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
-    return Accelerator(mixed_precision=cfg.mixed_precision, cpu=on_cpu, project_config=project,
-                       log_with=None if cfg.log_with == "none" else cfg.log_with, kwargs_handlers=[ddp])
+    return Accelerator(
+        mixed_precision=cfg.mixed_precision,
+        cpu=on_cpu,
+        project_config=project,
+        log_with=None if cfg.log_with == "none" else cfg.log_with,
+        kwargs_handlers=[ddp],
+    )
 
 
 def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
@@ -362,8 +406,13 @@ def train(cfg: TrainConfig) -> Path:
     resume_dir = _resolve_resume(cfg)
     accelerator = make_accelerator(cfg)
     with accelerator.main_process_first():  # the first process fills the datasets cache, the others read it
-        rows = load_rows(cfg.data_source, cfg.train_split, annotations=cfg.annotations, streaming=cfg.streaming,
-                         max_episodes=cfg.max_episodes)
+        rows = load_rows(
+            cfg.data_source,
+            cfg.train_split,
+            annotations=cfg.annotations,
+            streaming=cfg.streaming,
+            max_episodes=cfg.max_episodes,
+        )
     where = f"{cfg.data_source} split {cfg.train_split!r}"
     check_rows(rows, cfg, where)
 
@@ -399,20 +448,31 @@ def train(cfg: TrainConfig) -> Path:
         collate = PairCollator(processor)
     else:
         collate = EpisodeCollator(
-            processor, use_images=config.use_images if cfg.stage == "train" else True,
-            use_map=config.use_map and cfg.stage == "train", map_object_classes=cfg.map_object_classes,
-            max_frames=cfg.max_frames, features=features, with_labels=cfg.stage == "train")
+            processor,
+            use_images=config.use_images if cfg.stage == "train" else True,
+            use_map=config.use_map and cfg.stage == "train",
+            map_object_classes=cfg.map_object_classes,
+            max_frames=cfg.max_frames,
+            features=features,
+            with_labels=cfg.stage == "train",
+        )
 
     trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not trainable:
         raise ConfigError("the model has no trainable parameters")
     decay = [p for n, p in trainable if p.ndim >= 2 and "temperature" not in n and "logit_scale" not in n]
-    no_decay = [p for n, p in trainable if not (p.ndim >= 2 and "temperature" not in n and "logit_scale" not in n)]
+    no_decay = [
+        p for n, p in trainable if not (p.ndim >= 2 and "temperature" not in n and "logit_scale" not in n)
+    ]
     optimizer = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.learning_rate, betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_epsilon)
+        lr=cfg.learning_rate,
+        betas=(cfg.adam_beta1, cfg.adam_beta2),
+        eps=cfg.adam_epsilon,
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, cosine_lambda(total_steps, cfg.warmup_steps, cfg.min_learning_rate / cfg.learning_rate))
+        optimizer, cosine_lambda(total_steps, cfg.warmup_steps, cfg.min_learning_rate / cfg.learning_rate)
+    )
     model, optimizer = accelerator.prepare(model, optimizer)
     accelerator.register_for_checkpointing(scheduler)  # stepped by us once per optimisation step
 
@@ -426,22 +486,33 @@ def train(cfg: TrainConfig) -> Path:
     accum = cfg.gradient_accumulation_steps
     if plan is not None:
         loader = torch.utils.data.DataLoader(
-            _PlanDataset(plan, rows, collate, rank, start_step, end_step, pairs), batch_size=None,
-            shuffle=False, num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(cfg.seed))
+            _PlanDataset(plan, rows, collate, rank, start_step, end_step, pairs),
+            batch_size=None,
+            shuffle=False,
+            num_workers=cfg.num_workers,
+            generator=torch.Generator().manual_seed(cfg.seed),
+        )
         batches: Iterator[dict[str, torch.Tensor]] = iter(loader)
     else:
         from datasets.distributed import split_dataset_by_node
 
         shard = split_dataset_by_node(rows, rank=rank, world_size=world) if world > 1 else rows
-        batches = _stream_micro_batches(shard, collate, cfg.batch_size, pairs, cfg.max_frames,
-                                        skip=start_step * accum)
+        batches = _stream_micro_batches(
+            shard, collate, cfg.batch_size, pairs, cfg.max_frames, skip=start_step * accum
+        )
 
     if cfg.log_with != "none":
         accelerator.init_trackers("liam", config=_hparams(cfg))
     unwrapped = accelerator.unwrap_model(model)
     is_main = accelerator.is_main_process
-    bar = tqdm(total=total_steps, initial=start_step, disable=not (is_main and cfg.progress_bar),
-               desc=f"{cfg.stage}", unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        total=total_steps,
+        initial=start_step,
+        disable=not (is_main and cfg.progress_bar),
+        desc=f"{cfg.stage}",
+        unit="step",
+        dynamic_ncols=True,
+    )
     model.train()
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -454,11 +525,21 @@ def train(cfg: TrainConfig) -> Path:
     device = accelerator.device
 
     def save(step_now: int) -> None:
-        write_checkpoint(out, step_now, lambda d: accelerator.save_state(str(d)),
-                         {"step": step_now, "total_steps": total_steps, "world_size": world,
-                          "global_batch": cfg.batch_size * accum * world},
-                         run_config, is_main=is_main, barrier=accelerator.wait_for_everyone,
-                         keep=cfg.save_total_limit)
+        write_checkpoint(
+            out,
+            step_now,
+            lambda d: accelerator.save_state(str(d)),
+            {
+                "step": step_now,
+                "total_steps": total_steps,
+                "world_size": world,
+                "global_batch": cfg.batch_size * accum * world,
+            },
+            run_config,
+            is_main=is_main,
+            barrier=accelerator.wait_for_everyone,
+            keep=cfg.save_total_limit,
+        )
 
     while step < end_step:
         micro = [_to_device(next(batches), device) for _ in range(accum)]
@@ -518,8 +599,11 @@ def train(cfg: TrainConfig) -> Path:
             t_last, samples_since = now, 0
             if cfg.log_with != "none":
                 accelerator.log(log, step=step)
-        bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{log['lr']:.2e}",
-                        **({"samples/s": f"{log['samples_per_s']:.1f}"} if "samples_per_s" in log else {}))
+        bar.set_postfix(
+            loss=f"{loss_value:.4f}",
+            lr=f"{log['lr']:.2e}",
+            **({"samples/s": f"{log['samples_per_s']:.1f}"} if "samples_per_s" in log else {}),
+        )
         bar.update(1)
         if is_main:
             with open(out / LOG_FILE, "a", encoding="utf-8") as fh:
@@ -558,7 +642,9 @@ class _nullcontext:
         return None
 
 
-def _global_counts(micro: list[dict[str, torch.Tensor]], config: Any, accelerator: Any) -> dict[str, torch.Tensor]:
+def _global_counts(
+    micro: list[dict[str, torch.Tensor]], config: Any, accelerator: Any
+) -> dict[str, torch.Tensor]:
     """Step counts of each loss term over every micro-batch of every process (the global batch)."""
     a = o = p = 0
     for batch in micro:
