@@ -1,43 +1,4 @@
 """LIAM processor and the ALFRED vocabularies (DESIGN 3, 6): self-contained, copied beside saved weights."""
 
-from .processing_liam import (
-    ACTION_TO_ID,
-    ACTIONS,
-    API_TO_DISCRETE,
-    GRANULARITIES,
-    INTERACTION_ACTIONS,
-    NO_OBJECT,
-    NUM_REAL_ACTIONS,
-    OBJECT_TO_ID,
-    OBJECTS,
-    PAD_ACTION,
-    PAD_ACTION_ID,
-    STOP_ACTION,
-    STOP_ACTION_ID,
-    LiamProcessor,
-    action_id,
-    build_clip_tokenizer,
-    clean_text,
-    object_id,
-)
-
-__all__ = [
-    "ACTIONS",
-    "ACTION_TO_ID",
-    "API_TO_DISCRETE",
-    "GRANULARITIES",
-    "INTERACTION_ACTIONS",
-    "NO_OBJECT",
-    "NUM_REAL_ACTIONS",
-    "OBJECTS",
-    "OBJECT_TO_ID",
-    "PAD_ACTION",
-    "PAD_ACTION_ID",
-    "STOP_ACTION",
-    "STOP_ACTION_ID",
-    "LiamProcessor",
-    "action_id",
-    "build_clip_tokenizer",
-    "clean_text",
-    "object_id",
-]
+from .processing_liam import *
+from .processing_liam import __all__  # noqa: F401

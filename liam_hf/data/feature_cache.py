@@ -27,6 +27,8 @@ from typing import Any
 import datasets
 import numpy as np
 
+from liam_hf.data.atomic import atomic_directory
+
 INFO_FILE = "feature_cache.json"
 FORMAT_VERSION = 1
 GRANULARITIES = ("word", "sentence", "token")
@@ -202,11 +204,9 @@ def build_feature_cache(
     fingerprint = str(encoder.clip_fingerprint())
     dim = _probe_dim(encoder, processor, granularity)
     enc = _Encoder(encoder, processor, granularity, batch_size, device, autocast_dtype)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    tmp.mkdir(parents=True)
     counts = {"rows": 0, "frames": 0}
     start = time.time()
-    try:
+    with atomic_directory(out) as tmp:
         dim_box = [dim]
         try:
             built = datasets.Dataset.from_generator(
@@ -237,16 +237,6 @@ def build_feature_cache(
             "seconds": round(time.time() - start, 2),
         }
         (tmp / INFO_FILE).write_text(json.dumps(info, indent=2, default=str), encoding="utf-8")
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:6]}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

@@ -22,9 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import time
-import uuid
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -44,6 +42,7 @@ from liam_hf.data.alfred import (
     list_trials,
     resolve_raw_root,
 )
+from liam_hf.data.atomic import atomic_directory
 
 logger = logging.getLogger(__name__)
 
@@ -201,11 +200,9 @@ def build_alfred_parquet(
     if num_shards < 1:
         raise ValueError(f"num_shards must be >= 1, got {num_shards}")
     layouts = Path(layouts_dir) if layouts_dir else default_layouts_dir(raw)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    tmp.mkdir(parents=True)
     report: dict[str, Any] = {"source": str(raw), "splits": {}, "skipped": [], "unknown_objects": {}}
     start = time.time()
-    try:
+    with atomic_directory(out) as tmp:
         for split in splits:
             if split not in SPLITS:
                 raise ValueError(f"unknown split {split!r}; expected some of {list(SPLITS)}")
@@ -248,16 +245,6 @@ def build_alfred_parquet(
         (tmp / "README.md").write_text(
             dataset_card(report["splits"], source=str(raw), skipped=len(report["skipped"])), encoding="utf-8"
         )
-        if out.exists():  # overwrite: swap in the new build, then drop the old one
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:6]}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     if push_to_hub:
         push_folder_to_hub(out, push_to_hub, private=private)
     return report
