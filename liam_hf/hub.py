@@ -126,6 +126,7 @@ def make_model_card(
     task: str | None = None,
     pretraining: bool = False,
     description: str | None = None,
+    results_table: str | None = None,
 ) -> str:
     """The README.md of a LIAM repo: YAML metadata (library_name, tags, datasets, metrics, model-index
     results when given) and a body with the configuration, usage and results.
@@ -133,6 +134,8 @@ def make_model_card(
     `pretraining=True` describes a `LiamForContrastivePretraining` checkpoint (its task and usage).
     `results` maps an evaluation split to its metrics, e.g. `{"valid_seen": {"accuracy": 78.1,
     "macro_f1": 70.2}}`; `macro_f1` / `f1` is the mean per-class F1 over the 13 real classes (DESIGN 5.3).
+    `results_table` (Markdown, e.g. the evaluation's table with the baselines) replaces the card's own
+    table of `results` in the Results section.
     """
     from huggingface_hub import EvalResult, ModelCard, ModelCardData
 
@@ -228,9 +231,13 @@ def make_model_card(
             "without it."
         ),
     ]
-    if rows:
-        lines += ["", "## Results", "", "| split | metric | value |", "|---|---|---|"]
-        lines += [f"| {split} | {_METRIC_NAMES.get(m, (m, m))[1]} | {v:.2f} |" for split, m, v in rows]
+    if rows or results_table:
+        lines += ["", "## Results", ""]
+        if results_table:
+            lines.append(results_table.strip())
+        else:
+            lines += ["| split | metric | value |", "|---|---|---|"]
+            lines += [f"| {split} | {_METRIC_NAMES.get(m, (m, m))[1]} | {v:.2f} |" for split, m, v in rows]
         lines += [
             "",
             (

@@ -202,6 +202,7 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
     )
     card = (push_dir / "README.md").read_text()
     assert "previous_action" in card and "model.safetensors" in {p.name for p in push_dir.iterdir()}
+    assert card.count("## Results") == 1  # the evaluation's table (with baselines), once
 
 
 @pytest.mark.slow

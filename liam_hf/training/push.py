@@ -35,18 +35,14 @@ def push(cfg: PushConfig) -> Any:
     if not cfg.repo_id:
         raise ConfigError("repo_id is not set (e.g. --repo_id user/liam-vit-b-32)")
     _, model, processor, _ = load_model(cfg.model_path)
-    results = None
-    description = None
+    results = table = None
     if cfg.results:
         path = Path(cfg.results)
         if not path.is_file():
             raise ConfigError(f"results file not found: {path}")
         raw = json.loads(path.read_text(encoding="utf-8"))
         results = card_results(raw)
-        description = (
-            "LIAM (language-image-action-map Transformer for ALFRED), trained with liam-hf.\n\n"
-            "## Results\n\n" + results_table(raw)
-        )
+        table = results_table(raw)
     out = push_to_hub(
         model,
         processor,
@@ -55,7 +51,7 @@ def push(cfg: PushConfig) -> Any:
         dry_run_dir=cfg.dry_run_dir if cfg.dry_run else None,
         commit_message=cfg.commit_message,
         private=cfg.private,
-        description=description,
+        results_table=table,
     )
     print(f"wrote {out}" if cfg.dry_run else f"pushed to {cfg.repo_id}: {out}")
     return out
