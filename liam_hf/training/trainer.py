@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from liam_hf.modeling.modeling_liam import INTERACTION_ACTION_IDS
 from liam_hf.training.checkpoint import (
     CheckpointError,
     check_resumable,
@@ -47,7 +48,6 @@ logger = logging.getLogger(__name__)
 
 TRAINING_CONFIG_FILE = "training_config.json"
 LOG_FILE = "train_log.jsonl"  # one JSON line per optimisation step (loss, lr, accuracies, throughput)
-INTERACTION_IDS = (5, 11)  # inclusive range of the interaction action ids (DESIGN 6.1)
 
 
 # --- model loading ---------------------------------------------------------------------------------------
@@ -311,7 +311,7 @@ def action_loss_sums(outputs: Any, batch: dict[str, torch.Tensor], config: Any) 
     if obj is not None and config.object_loss_weight:
         o_mask = obj != -100
         if config.object_loss_steps == "interaction":
-            o_mask &= (labels >= INTERACTION_IDS[0]) & (labels <= INTERACTION_IDS[1])
+            o_mask &= (labels >= INTERACTION_ACTION_IDS[0]) & (labels <= INTERACTION_ACTION_IDS[-1])
         target = torch.where(o_mask, obj, torch.full_like(obj, -100))
         out["object_sum"] = F.cross_entropy(
             outputs.object_logits.float().flatten(0, 1), target.flatten(), ignore_index=-100, reduction="sum"
@@ -655,7 +655,7 @@ def _global_counts(
         if obj is not None:
             o_mask = obj != -100
             if config.object_loss_steps == "interaction":
-                o_mask &= (labels >= INTERACTION_IDS[0]) & (labels <= INTERACTION_IDS[1])
+                o_mask &= (labels >= INTERACTION_ACTION_IDS[0]) & (labels <= INTERACTION_ACTION_IDS[-1])
             o = o + o_mask.sum()
         sm = batch.get("step_mask")
         p = p + (a_mask.sum() if sm is None else sm.bool().sum())
