@@ -6,6 +6,7 @@ import copy
 import os
 
 import pytest
+from liam_hf.modeling.configuration_liam import LiamConfig
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -17,6 +18,20 @@ TINY_CLIP_CONFIG = {
     "vision_cfg": {"image_size": 32, "layers": 1, "width": 64, "patch_size": 16},
     "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
 }
+
+
+def tiny_liam_config(**overrides: object) -> LiamConfig:
+    """A small LiamConfig over TINY_CLIP_CONFIG (hidden 32, 4 heads); keyword arguments override fields."""
+    kwargs = {
+        "clip_model_name": "tiny",
+        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
+        "hidden_size": 32,
+        "num_attention_heads": 4,
+        "intermediate_size": 64,
+        "adapter_hidden_size": 16,
+        **overrides,
+    }
+    return LiamConfig(**kwargs)
 
 
 @pytest.fixture

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import copy
 import time
 
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_CLIP_CONFIG
-from liam_hf.modeling.configuration_liam import LiamConfig
+from conftest import tiny_liam_config
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import ACTIONS, LiamProcessor
 
@@ -23,18 +21,9 @@ EPISODE_ACTIONS = [
 
 
 def make_model(**overrides) -> LiamForActionPrediction:
-    kwargs = {
-        "clip_model_name": "tiny",
-        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
-        "hidden_size": 32,
-        "num_attention_heads": 4,
-        "intermediate_size": 64,
-        "adapter_hidden_size": 16,
-        "initializer_range": 0.2,  # large random weights: every input matters
-    }
-    kwargs.update(overrides)
     torch.manual_seed(0)
-    return LiamForActionPrediction(LiamConfig(**kwargs)).eval()
+    # large random weights: every input matters
+    return LiamForActionPrediction(tiny_liam_config(**{"initializer_range": 0.2, **overrides})).eval()
 
 
 def episode(steps: int, seed: int = 0, channels: int = 4) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import TINY_CLIP_CONFIG
+from conftest import TINY_CLIP_CONFIG, tiny_liam_config
 from liam_hf.modeling.configuration_liam import LiamConfig
 from liam_hf.modeling.modeling_liam import (
     LiamForActionPrediction,
@@ -18,22 +18,9 @@ from liam_hf.modeling.modeling_liam import (
 )
 
 
-def tiny_config(**overrides) -> LiamConfig:
-    kwargs = {
-        "clip_model_name": "tiny",
-        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
-        "hidden_size": 32,
-        "num_attention_heads": 4,
-        "intermediate_size": 64,
-        "adapter_hidden_size": 16,
-    }
-    kwargs.update(overrides)
-    return LiamConfig(**kwargs)
-
-
 def make_model(**overrides) -> LiamForContrastivePretraining:
     torch.manual_seed(0)
-    return LiamForContrastivePretraining(tiny_config(**overrides)).eval()
+    return LiamForContrastivePretraining(tiny_liam_config(**overrides)).eval()
 
 
 def text_rows(batch: int, rows: int, seed: int = 0) -> torch.Tensor:

@@ -9,7 +9,7 @@ import time
 
 import pytest
 import torch
-from conftest import TINY_CLIP_CONFIG
+from conftest import TINY_CLIP_CONFIG, tiny_liam_config
 from liam_hf.modeling.configuration_liam import OPENAI_CLIP_MEAN, LiamConfig
 from liam_hf.modeling.modeling_liam import (
     TOKEN_ACTION,
@@ -25,18 +25,8 @@ ATOL = 1e-5
 
 
 def tiny_config(**overrides) -> LiamConfig:
-    kwargs = {
-        "clip_model_name": "tiny",
-        "clip_model_config": copy.deepcopy(TINY_CLIP_CONFIG),
-        "hidden_size": 32,
-        "num_attention_heads": 4,
-        "intermediate_size": 64,
-        "adapter_hidden_size": 16,
-        "max_position_embeddings": 256,
-        "initializer_range": 0.2,  # large random weights, so that every dependence shows in the outputs
-    }
-    kwargs.update(overrides)
-    return LiamConfig(**kwargs)
+    # large random weights, so that every dependence shows in the outputs
+    return tiny_liam_config(**{"max_position_embeddings": 256, "initializer_range": 0.2, **overrides})
 
 
 def make_model(**overrides) -> LiamForActionPrediction:
