@@ -81,7 +81,8 @@ def alfred_train_lengths(root: Path | None = None) -> np.ndarray:
     """Episode lengths (low actions + the final stop) of every real ALFRED train trial.
 
     Counted as the `"api_action"` entries after `"low_actions"` in each file (one per low action; 6x faster
-    than parsing 105 MB of JSON), checked against a full parse on every 100th file."""
+    than parsing 105 MB of JSON), checked against a full parse on every 100th file.
+    """
     root = root or default_alfred_root()
     files = sorted((root / "json_2.1.0" / "train").glob("*/*/traj_data.json"))
     if not files:

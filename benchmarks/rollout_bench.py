@@ -92,7 +92,8 @@ def rollout_benchmark(
     compare_unbatched: bool = False,
 ) -> dict[str, Any]:
     """Time the batched rollout (and, optionally, one episode at a time) of a saved model on `num_trials`
-    trials of `split`; returns the measurements with the CPU and torch's thread count."""
+    trials of `split`; returns the measurements with the CPU and torch's thread count.
+    """
     from liam_hf.evaluation.rollout import load_trials
     from liam_hf.loading import load_model
 

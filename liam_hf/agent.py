@@ -119,7 +119,8 @@ class LiamAgent:
 
     def keep(self, positions: Sequence[int]) -> None:
         """Keep only the episodes at `positions` of the current batch (in that order); finished episodes
-        dropped this way cost nothing in later steps."""
+        dropped this way cost nothing in later steps.
+        """
         if self.episodes is None:
             raise RuntimeError("call reset_batch(instructions) before keep()")
         self.episodes.keep(list(positions))

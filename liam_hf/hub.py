@@ -56,7 +56,8 @@ _registered = False
 
 def register_auto_classes() -> None:
     """Register LIAM with AutoConfig / AutoModel / AutoModelForPreTraining / AutoProcessor, so that
-    `AutoModel.from_pretrained(folder)` works without `trust_remote_code` where liam_hf is installed."""
+    `AutoModel.from_pretrained(folder)` works without `trust_remote_code` where liam_hf is installed.
+    """
     global _registered
     if _registered:
         return
@@ -405,7 +406,8 @@ def save_model_folder(
 ) -> Path:
     """Write a complete Hub folder: weights (safetensors), config with auto_map, remote code, processor,
     README.md (and `attachments=[...]`: files copied under media/ and shown in the card).
-    `processor=None` builds the matching `LiamProcessor` from the model's config."""
+    `processor=None` builds the matching `LiamProcessor` from the model's config.
+    """
     if processor is None:
         from liam_hf.processing.processing_liam import LiamProcessor
 

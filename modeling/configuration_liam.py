@@ -268,7 +268,8 @@ def _vocabularies(
     kwargs: dict[str, Any],
 ) -> tuple[list[str], list[str], list[str]]:
     """The checked vocabularies of a config; pops and checks `id2label` / `label2id` and the counts of
-    older saved configs from `kwargs`, so a config.json that disagrees with its own names fails here."""
+    older saved configs from `kwargs`, so a config.json that disagrees with its own names fails here.
+    """
     id2label = kwargs.pop("id2label", None)
     label2id = kwargs.pop("label2id", None)
     if action_names is None and id2label:

@@ -168,7 +168,8 @@ def _pooled_image(output: Any) -> torch.Tensor:
 
 def text_tower_reads_end_token(clip: nn.Module) -> bool:
     """Whether the text tower is causal and pooled at the end token (open_clip's native tower, "argmax"
-    pooling): then a row's pooled feature depends only on its tokens up to the end token."""
+    pooling): then a row's pooled feature depends only on its tokens up to the end token.
+    """
     from open_clip.transformer import TextTransformer
 
     if hasattr(clip, "text"):
@@ -253,7 +254,8 @@ class LiamMapEncoder(nn.Module):
 
 class LiamImageActionFusion(nn.Module):
     """The pair fusion `f` of docs/design.md 1.6: two frame embeddings as 2 channels of a Conv1d(2, h, 3) + LeakyReLU
-    plus a residual Conv1d(2, h, 1), averaged over the feature axis: (N, D), (N, D) -> (N, h)."""
+    plus a residual Conv1d(2, h, 1), averaged over the feature axis: (N, D), (N, D) -> (N, h).
+    """
 
     def __init__(self, config: LiamConfig) -> None:
         super().__init__()
@@ -366,7 +368,8 @@ class LiamAttention(nn.Module):
         eager: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(output, keys, values, attention weights or None): SDPA, or the eager softmax when `eager`
-        (`attn_implementation="eager"`, or attention weights asked for)."""
+        (`attn_implementation="eager"`, or attention weights asked for).
+        """
         batch, length, width = hidden_states.shape
 
         def heads(x: torch.Tensor) -> torch.Tensor:
@@ -519,7 +522,8 @@ def _check_extra_kwargs(kwargs: dict[str, Any]) -> None:
 
 class _Language(NamedTuple):
     """The language of a forward call: CLIP features (B, m, D_clip) and mask (None when cached), its
-    length per episode (B,), the index of the first new step and the batch size."""
+    length per episode (B,), the index of the first new step and the batch size.
+    """
 
     features: torch.Tensor | None
     mask: torch.Tensor | None
@@ -560,7 +564,8 @@ class LiamPreTrainedModel(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         """LIAM's own modules: normal(0, initializer_range) / LayerNorm (1, 0); open_clip modules keep their own
-        initialisation, except the non-persistent causal mask, rebuilt here (it is not saved)."""
+        initialisation, except the non-persistent causal mask, rebuilt here (it is not saved).
+        """
         std = self.config.initializer_range
         if getattr(module, "_liam_clip_module", False):
             mask = getattr(module, "attn_mask", None)
@@ -677,7 +682,8 @@ class LiamPreTrainedModel(PreTrainedModel):
         """`get_text_features` with the batch cut to its longest row first: (N, 77) -> (N, D_clip).
 
         Equal to `get_text_features` (a causal tower read at the end token never looks past it) at a
-        fraction of the cost for short rows such as single words; other towers run at full length."""
+        fraction of the cost for short rows such as single words; other towers run at full length.
+        """
         self._check_ids(input_ids, "input_ids", 2)
         if not text_tower_reads_end_token(self.clip):
             return self.get_text_features(input_ids)
@@ -691,7 +697,8 @@ class LiamPreTrainedModel(PreTrainedModel):
     def get_text_token_features(self, input_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected CLIP hidden state of every token: (N, 77) -> ((N, 77, D_clip), valid (N, 77) bool).
 
-        A token is valid up to the last non-zero id of its row (open_clip pads with id 0)."""
+        A token is valid up to the last non-zero id of its row (open_clip pads with id 0).
+        """
         self._check_ids(input_ids, "input_ids", 2)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
             features = encode_text_tokens(self.clip, input_ids)
@@ -714,7 +721,8 @@ class LiamPreTrainedModel(PreTrainedModel):
         self, pixel_values: torch.Tensor, step_mask: torch.Tensor | None = None
     ) -> torch.Tensor:
         """CLIP features of an episode batch: (B, T, 3, S, S) -> (B, T, D_clip); padded steps give zeros
-        (and are not encoded)."""
+        (and are not encoded).
+        """
         size = self.config.image_size
         if pixel_values.ndim != 5 or tuple(pixel_values.shape[2:]) != (3, size, size):
             raise ValueError(
@@ -743,7 +751,8 @@ class LiamPreTrainedModel(PreTrainedModel):
 
         (B, L, 77) ids (all-zero rows, or rows where the optional (B, L) `text_attention_mask` is 0, are
         padding) -> (text_embeds (B, m, D_clip), text_attention_mask (B, m)), real entries first:
-        word / sentence: one pooled embedding per row; token: every token of every row."""
+        word / sentence: one pooled embedding per row; token: every token of every row.
+        """
         self._check_ids(input_ids, "input_ids", 3)
         granularity = granularity or self.config.language_granularity
         batch, rows, length = input_ids.shape
@@ -776,7 +785,8 @@ class LiamPreTrainedModel(PreTrainedModel):
 
     def clip_fingerprint(self, processor: Any | None = None) -> str:
         """sha256 over the CLIP weights, the open_clip config and, given the processor that feeds the model,
-        its preprocessing settings (the processor owns them): the key of the feature cache."""
+        its preprocessing settings (the processor owns them): the key of the feature cache.
+        """
         digest = hashlib.sha256()
         meta: dict[str, Any] = {"clip_model_config": self.config.clip_model_config}
         if processor is not None:
@@ -806,7 +816,8 @@ def _compact(features: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, 
 @contextlib.contextmanager
 def eval_mode(module: nn.Module) -> Iterator[None]:
     """Run `module` in eval mode and give every submodule back its own train / eval flag afterwards, so a
-    step-by-step caller never depends on, or changes, the mode its caller left the model in."""
+    step-by-step caller never depends on, or changes, the mode its caller left the model in.
+    """
     modules = list(module.modules())
     modes = [m.training for m in modules]
     for m in modules:  # what module.eval() does, without the cost of its recursive calls
@@ -841,7 +852,8 @@ class LiamStepOutput(ModelOutput):
 class LiamEpisodes:
     """A batch of episodes run in lockstep by `start_episode` / `step`: the key/value cache (language
     encoded once, then the tokens of each step appended), the step count and each episode's last action.
-    `keep(index)` drops finished episodes so later steps cost nothing for them."""
+    `keep(index)` drops finished episodes so later steps cost nothing for them.
+    """
 
     def __init__(self, cache: LiamCache, max_positions: int) -> None:
         self.cache = cache
@@ -884,7 +896,8 @@ class LiamEpisodes:
 class LiamSteppingMixin:
     """`start_episode` / `step`: the step-by-step policy shipped with the model (remote code), batched over
     episodes. Runs in eval mode without changing the caller's train / eval mode, without gradients, with
-    the inputs cast to the model's dtype."""
+    the inputs cast to the model's dtype.
+    """
 
     @torch.no_grad()
     def start_episode(
@@ -894,7 +907,8 @@ class LiamSteppingMixin:
         text_embeds: torch.FloatTensor | None = None,
     ) -> LiamEpisodes:
         """Encode the instructions of B episodes once: input_ids (B, L, 77) as the processor gives them for
-        `instructions=[...]` (or text_embeds (B, m, D_clip) with text_attention_mask)."""
+        `instructions=[...]` (or text_embeds (B, m, D_clip) with text_attention_mask).
+        """
         if text_embeds is not None:
             text_embeds = text_embeds.to(self.dtype)
         with eval_mode(self):
@@ -910,7 +924,8 @@ class LiamSteppingMixin:
         self, episodes: LiamEpisodes, previous_action_ids: torch.Tensor | None, device: torch.device
     ) -> torch.Tensor:
         """(B,) the action token of a_{t-1} for the new step: pad at step 0, the given ids (checked), or the
-        episodes' own last chosen actions."""
+        episodes' own last chosen actions.
+        """
         pad = self.config.pad_action_id
         batch, t = episodes.batch_size, episodes.num_steps
         if t == 0:
@@ -1007,7 +1022,8 @@ class LiamSteppingMixin:
 class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     """LIAM (docs/design.md 1.1-1.5): language, frames, previous actions and semantic maps fused by a Transformer
     encoder; action, object and goal-progress heads read at the frame tokens. Runs on a key/value cache
-    (`use_cache` / `past_key_values`) for step-by-step agents."""
+    (`use_cache` / `past_key_values`) for step-by-step agents.
+    """
 
     _tied_weights_keys = {"action_decoder.weight": "action_embeddings.weight"}  # noqa: RUF012
 
@@ -1071,7 +1087,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         cls, path_or_model: str | os.PathLike | LiamForContrastivePretraining, **config_kwargs: Any
     ) -> LiamForActionPrediction:
         """Initialise from a pre-training model (or its saved folder): its CLIP weights and action embedding;
-        everything else random. Keyword arguments override the configuration (not the CLIP architecture)."""
+        everything else random. Keyword arguments override the configuration (not the CLIP architecture).
+        """
         source = path_or_model
         if not isinstance(source, LiamForContrastivePretraining):
             source = LiamForContrastivePretraining.from_pretrained(path_or_model)
@@ -1368,7 +1385,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         steps: int,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, T) the action a_{t-1} of every new step t (pad where there is none), and the action of the
-        last step when it was given (kept pending in the cache for the next step)."""
+        last step when it was given (kept pending in the cache for the next step).
+        """
         device, pad = self.token_type_embeddings.weight.device, self.config.pad_action_id
         first_step = cache.num_steps if cache is not None else 0
         pending = cache.pending_action_ids if cache is not None else None
@@ -1403,7 +1421,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         cache: LiamCache | None,
     ) -> _Tokens:
         """The new tokens `[language ; frames ; actions ; maps]` (docs/design.md 1.3): embeddings
-        plus modality type and sinusoidal position, normalised, with the metadata of the attention rule."""
+        plus modality type and sinusoidal position, normalised, with the metadata of the attention rule.
+        """
         config, device = self.config, self.token_type_embeddings.weight.device
         dtype = self.token_type_embeddings.weight.dtype
         batch, steps = valid.shape
@@ -1446,7 +1465,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         self, tokens: _Tokens, cache: LiamCache | None, use_cache: bool, attentions: bool, hidden_states: bool
     ) -> _LayerOutput:
         """Run every layer for the new tokens against the cached and new keys (docs/design.md 1.4's
-        mask); append their keys, values and metadata to the cache (a new one with `use_cache`)."""
+        mask); append their keys, values and metadata to the cache (a new one with `use_cache`).
+        """
         past_len = cache.get_seq_length() if cache is not None else 0
         if cache is not None and past_len:
             key_type = torch.cat([cache.token_type, tokens.token_type], dim=1)
@@ -1518,7 +1538,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     ) -> dict[str, torch.Tensor]:
         """(B, T) bool: the steps each loss term counts (docs/design.md 1.5). The one place of the
         rule: actions at real, labelled, non-pad steps; objects at labelled steps of the interaction
-        actions (or every labelled step with object_loss_steps="all"); progress at every real step."""
+        actions (or every labelled step with object_loss_steps="all"); progress at every real step.
+        """
         config = self.config
         valid = torch.ones_like(labels, dtype=torch.bool) if step_mask is None else step_mask.bool()
         valid = valid.to(labels.device)
@@ -1544,7 +1565,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         step_mask: torch.Tensor,
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Each loss term as (sum over its steps, number of steps), unweighted. Progress only for full
-        episodes (`progress` None on a cache: its target needs the episode length)."""
+        episodes (`progress` None on a cache: its target needs the episode length).
+        """
         labels = labels.to(action_logits.device)
         masks = self.loss_masks(labels, object_labels, step_mask)
         sums = {"action": _cross_entropy_sum(action_logits, labels, masks["action"])}
@@ -1563,7 +1585,8 @@ def weighted_loss(
     sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor], config: LiamConfig
 ) -> torch.Tensor:
     """`L = CE_action + w_o CE_object + w_p MSE_progress`, each term's sum divided by its step count
-    (counts over a larger batch than the sums normalise over that batch)."""
+    (counts over a larger batch than the sums normalise over that batch).
+    """
     weights = {"action": 1.0, "object": config.object_loss_weight, "progress": config.progress_loss_weight}
     terms = [weights[name] * sums[name] / counts[name].clamp(min=1) for name in weights if name in sums]
     return sum(terms[1:], terms[0])
@@ -1584,7 +1607,8 @@ def _cross_entropy_sum(logits: torch.Tensor, targets: torch.Tensor, keep: torch.
 class LiamForContrastivePretraining(LiamPreTrainedModel):
     """Contrastive alignment of CLIP with the actions (docs/design.md 1.6, 1.7), chosen by `config.pretraining_stage`:
     "image-action" (pairs of consecutive frames x unique actions, both KL directions) or "triple" (plus
-    CLIP's text-image loss over episodes, weighted (1 - alpha, alpha))."""
+    CLIP's text-image loss over episodes, weighted (1 - alpha, alpha)).
+    """
 
     def __init__(self, config: LiamConfig) -> None:
         super().__init__(config)
@@ -1598,7 +1622,8 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
     def _apply_stage(self) -> None:
         """Stage 1 trains the image tower, the fusion and the action embedding (docs/design.md 5.1): the text tower
         and CLIP's logit scale get no gradient there, so they are frozen (which also keeps DDP from waiting
-        for their gradients). Stage 2 trains both towers."""
+        for their gradients). Stage 2 trains both towers.
+        """
         image_action = self.config.pretraining_stage == "image-action"
         for name, param in self.clip.named_parameters():
             if not name.startswith("visual."):
@@ -1620,7 +1645,8 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
 
         (B, T, D) frame features, (B, T) actions -> (logits (P, U), pair targets (P,) as column indices,
         pair action ids (P,), unique action ids (U,)). A pair (t, t+1) counts when both frames are real and
-        a_t is neither stop nor pad."""
+        a_t is neither stop nor pad.
+        """
         config = self.config
         batch, steps = action_ids.shape
         valid = (
@@ -1742,7 +1768,8 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         valid: torch.Tensor,
     ) -> torch.Tensor:
         """(B, B) CLIP-scaled cosine similarities of each episode's mean instruction embedding (one per
-        sentence) with each episode's mean frame embedding (the triple stage, docs/design.md 1.7)."""
+        sentence) with each episode's mean frame embedding (the triple stage, docs/design.md 1.7).
+        """
         if input_ids is not None:
             text_features, text_mask = self.encode_language(input_ids, text_attention_mask, granularity="sentence")
         elif text_embeds is not None:
@@ -1764,7 +1791,8 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
 def image_action_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Mean of KL(Q_I2A || softmax_rows(S)) (per pair) and KL(Q_A2I || softmax_cols(S)) (per action).
 
-    Q[i, j] = 1 when pair i has action column j, normalised over rows (I2A) and over columns (A2I)."""
+    Q[i, j] = 1 when pair i has action column j, normalised over rows (I2A) and over columns (A2I).
+    """
     q = F.one_hot(targets, num_classes=logits.shape[1]).to(logits.dtype)
     q_i2a = q / q.sum(dim=1, keepdim=True)
     q_a2i = q / q.sum(dim=0, keepdim=True)

@@ -68,7 +68,8 @@ def _lookup_object(name: str | None, table: Mapping[str, int], where: str) -> in
 
 def action_id(name: str, where: str = "") -> int:
     """Id in the default (ALFRED) vocabulary of an action given by its discrete (`LookDown_15`) or api
-    (`LookDown`) name; `<<pad>>` is padding, not an action."""
+    (`LookDown`) name; `<<pad>>` is padding, not an action.
+    """
     return _lookup_action(name, ACTION_TO_ID, where)
 
 
@@ -276,7 +277,8 @@ class LiamProcessor(ProcessorMixin):
         object_names: Sequence[str] | None = None,
     ) -> LiamProcessor:
         """Build offline from an open_clip model name (or its config dict); `pretrained` (a tag) only
-        selects that tag's image statistics, nothing is downloaded. The vocabularies default to ALFRED's."""
+        selects that tag's image statistics, nothing is downloaded. The vocabularies default to ALFRED's.
+        """
         if clip_model_config is None:
             import open_clip
 
@@ -303,7 +305,8 @@ class LiamProcessor(ProcessorMixin):
     @classmethod
     def from_config(cls, config: Any) -> LiamProcessor:
         """Build the processor that matches a `LiamConfig`: its backbone config (with the pretrained tag's
-        image statistics), language granularity, map channels (None when `use_map` is off) and vocabularies."""
+        image statistics), language granularity, map channels (None when `use_map` is off) and vocabularies.
+        """
         clip_model_config = dict(getattr(config, "clip_model_config", None) or {}) or None
         pretrained = getattr(config, "clip_pretrained", None)
         tag_cfg = getattr(config, "clip_preprocess_cfg", None)
@@ -331,7 +334,8 @@ class LiamProcessor(ProcessorMixin):
     def check_config(self, config: Any) -> None:
         """Fail fast unless this processor makes inputs for a model with `config` (a `LiamConfig`): the
         same action and object vocabularies, language granularity, token length, image size and map
-        channels. Loading a model with its processor calls it, as open_clip checks its special tokens."""
+        channels. Loading a model with its processor calls it, as open_clip checks its special tokens.
+        """
         expected = {
             "action_names": list(config.action_names),
             "object_names": list(config.object_names),
@@ -352,7 +356,8 @@ class LiamProcessor(ProcessorMixin):
 
     def save_pretrained(self, save_directory: Any, push_to_hub: bool = False, **kwargs: Any) -> Any:
         """Save tokenizer and settings; the tokenizer is saved without the truncation state of the last
-        call, so saving is deterministic."""
+        call, so saving is deterministic.
+        """
         backend = getattr(self.tokenizer, "backend_tokenizer", None)
         if backend is not None:
             backend.no_truncation()
@@ -428,7 +433,8 @@ class LiamProcessor(ProcessorMixin):
 
     def tokenize_units(self, units: Sequence[str]) -> torch.Tensor:
         """Token rows (N, context_length) of text units as `split_instruction` returns them (word or
-        sentence granularity): row i equals the row of unit i in `tokenize_instruction`."""
+        sentence granularity): row i equals the row of unit i in `tokenize_instruction`.
+        """
         return torch.from_numpy(self._pad_rows(self._encode_ids(list(units))))
 
     def _instruction_rows(self, instruction: str | Sequence[str], granularity: str, where: str) -> np.ndarray:
@@ -456,7 +462,8 @@ class LiamProcessor(ProcessorMixin):
         self, instructions: Sequence[str | Sequence[str]], granularity: str | None = None
     ) -> dict[str, torch.Tensor]:
         """A batch of instructions: `input_ids` (B, L, context_length) with all-zero padding rows, and
-        `text_attention_mask` (B, L)."""
+        `text_attention_mask` (B, L).
+        """
         out = self._batch_text(instructions, self._granularity(granularity))
         return {k: torch.from_numpy(v) for k, v in out.items()}
 
@@ -540,7 +547,8 @@ class LiamProcessor(ProcessorMixin):
 
     def encode_actions(self, actions: Sequence[str], where: str = "actions") -> list[int]:
         """Action ids (docs/design.md 6.1) of ALFRED api or discrete names; unknown names raise
-        naming the step."""
+        naming the step.
+        """
         if isinstance(actions, str):
             raise TypeError(f"{where} must be a list of action names, got the string {actions!r}")
         ids = []
@@ -554,7 +562,8 @@ class LiamProcessor(ProcessorMixin):
 
     def encode_objects(self, objects: Sequence[str | None], where: str = "objects") -> list[int]:
         """Object ids (docs/design.md 6.2); None is NoObject and an ALFRED object id counts by its
-        class."""
+        class.
+        """
         if isinstance(objects, str):
             raise TypeError(f"{where} must be a list of object classes, got the string {objects!r}")
         ids = []
@@ -568,7 +577,8 @@ class LiamProcessor(ProcessorMixin):
 
     def decode_actions(self, ids: Sequence[Any] | np.ndarray | torch.Tensor) -> list[Any]:
         """Action names of ids of any shape: (T,) -> [names], (B, T) -> [[names] per episode]; a scalar
-        gives one name. Pass ids, not logits (take `logits.argmax(-1)` first)."""
+        gives one name. Pass ids, not logits (take `logits.argmax(-1)` first).
+        """
         return _decode(ids, self.action_names, "action")
 
     def decode_objects(self, ids: Sequence[Any] | np.ndarray | torch.Tensor) -> list[Any]:

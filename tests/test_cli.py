@@ -121,7 +121,7 @@ def synth(tmp_path_factory):
 
 
 def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
-    """liam train -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
+    """Liam train -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
     cfg_file = tmp_path / "tiny.json"
     cfg_file.write_text(
         json.dumps(
@@ -209,7 +209,8 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     """`liam demo` on a fresh folder: offline, <= 10 minutes, and the trained model beats every
-    action-history baseline (accuracy and macro-F1) on the synthetic validation splits."""
+    action-history baseline (accuracy and macro-F1) on the synthetic validation splits.
+    """
     import time
 
     start = time.perf_counter()

@@ -41,8 +41,9 @@ COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
-    """torchrun (and accelerate launch) with 2 processes (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
-    accumulation steps: same global batches, same dropout, same weights (within float tolerance)."""
+    """Torchrun (and accelerate launch) with 2 processes (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
+    accumulation steps: same global batches, same dropout, same weights (within float tolerance).
+    """
     if shutil.which("torchrun") is None and not os.path.exists(
         os.path.join(os.path.dirname(sys.executable), "torchrun")
     ):
@@ -128,7 +129,8 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
 
 def test_global_batch_normalisation(synth, tmp_path):
     """Losses are normalised over the global batch: 1 x 4 episodes == 2 x 2 with accumulation (no dropout),
-    though the episodes differ in length."""
+    though the episodes differ in length.
+    """
     model = {"use_map": False, "dropout": 0.0, "attention_dropout": 0.0, "adapter_dropout": 0.0}
     a = train(tiny_train_config(synth, tmp_path / "a", batch_size=4, **{**COMMON, "model": model}))
     b = train(

@@ -183,7 +183,8 @@ def _log(run: Path) -> list[dict]:
 
 def test_training_and_feature_cache_survive_kill_9(synth, tmp_path):
     """Killed at seeded points (feature-cache build, steps, checkpoints, final save), then resumed or
-    restarted: the final weights and log equal those of the uninterrupted run."""
+    restarted: the final weights and log equal those of the uninterrupted run.
+    """
     ref, record = tmp_path / "ref", tmp_path / "events.json"
     ref.mkdir()
     assert _run(_training(synth, ref / "run"), ref, record=record) == 0

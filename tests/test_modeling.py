@@ -1,5 +1,6 @@
 """LiamConfig and LiamForActionPrediction (docs/design.md 1.1-1.5, 3): causality of the attention, the key/value
-cache, save/load, the precomputed-feature path, losses, backbones, open_clip checkpoints and input errors."""
+cache, save/load, the precomputed-feature path, losses, backbones, open_clip checkpoints and input errors.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ import pytest
 import torch
 from conftest import TINY_CLIP_CONFIG, tiny_liam_config
 from liam_hf.modeling.configuration_liam import LiamConfig
-from liam_hf.processing.processing_liam import LiamProcessor
 from liam_hf.modeling.modeling_liam import (
     TOKEN_ACTION,
     TOKEN_FRAME,
@@ -21,6 +21,7 @@ from liam_hf.modeling.modeling_liam import (
     build_open_clip_model,
     liam_attention_mask,
 )
+from liam_hf.processing.processing_liam import LiamProcessor
 
 ATOL = 1e-5
 

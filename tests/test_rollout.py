@@ -37,7 +37,8 @@ from liam_hf.evaluation.rollout import (
 class LineEnv:
     """Goal conditions = the expert's interactions, to be done in order; any other interaction fails.
     Navigation always succeeds. Terminated at <<stop>>, truncated after 10 failures or `max_steps` steps
-    (SyntheticAlfredEnv's info keys and limits)."""
+    (SyntheticAlfredEnv's info keys and limits).
+    """
 
     def __init__(self, max_steps: int = 1000) -> None:
         self.max_steps = max_steps

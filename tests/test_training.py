@@ -258,7 +258,8 @@ def test_resume_continues_exactly(synth, tmp_path):
 
 def test_three_stages_chain_loss_falls_and_matching_beats_zero_shot(synth, tmp_path):
     """image-action -> triple -> train: the loss falls in each stage, pre-training raises Table 1's
-    matching accuracies above the untrained (zero-shot) model's, and from_pretrained(output) works."""
+    matching accuracies above the untrained (zero-shot) model's, and from_pretrained(output) works.
+    """
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
 
     from liam_hf.data.rows import load_rows

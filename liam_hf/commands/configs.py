@@ -1,5 +1,6 @@
 """Configs of the commands above training and evaluation (`liam demo`, `liam push`), and the config
-class of every `liam` subcommand."""
+class of every `liam` subcommand.
+"""
 
 from __future__ import annotations
 

@@ -574,7 +574,8 @@ def iter_raw_rows(
 def _stamp(trials: Sequence[Path], layouts_dir: Path) -> str:
     """What the rows depend on, so the datasets cache is redone when it changes: each trial file's path,
     size and mtime (and its ``raw_images/`` folder's, whose entries are the frames), and the content of the
-    layout files (small: a few MiB for all floor plans)."""
+    layout files (small: a few MiB for all floor plans).
+    """
     h = hashlib.sha256()
     for trial in trials:
         for path in (trial / "traj_data.json", trial / "raw_images"):
@@ -707,7 +708,8 @@ def _load_hub(
 ) -> datasets.Dataset | datasets.IterableDataset:
     """A Hub dataset repo written by build_alfred.py. Map-style: its shards are downloaded (or found in the
     local Hub cache, offline) and read as a folder, with every check; streaming reads from the Hub after
-    checking the shard set by the repo's file names."""
+    checking the shard set by the repo's file names.
+    """
     import huggingface_hub
 
     pattern = f"data/{split}-*.parquet"

@@ -336,7 +336,8 @@ class FeatureLookup:
 
     def uncovered(self, rows: Iterable[Mapping[str, Any]]) -> list[tuple[str, str, int]]:
         """Keys of the rows this cache cannot serve: absent, or cached from other content (instruction or
-        frames changed since the cache was built)."""
+        frames changed since the cache was built).
+        """
         out = []
         for row in rows:
             key = self.key(row)
@@ -370,7 +371,8 @@ class FeatureLookup:
         text: bool = True,
     ) -> dict[str, Any]:
         """Model inputs for a batch from the cache: ``text_embeds`` (B, m, D) + ``text_attention_mask`` (B, m),
-        and ``image_embeds`` (B, T, D) cut to ``lengths`` (default: each row's cached frames), zero-padded."""
+        and ``image_embeds`` (B, T, D) cut to ``lengths`` (default: each row's cached frames), zero-padded.
+        """
         import torch
 
         items = [self(r) for r in rows]

@@ -289,7 +289,8 @@ def semantic_maps(
 
 def check_geometry(example: Mapping[str, Any]) -> None:
     """Refuse a row whose start pose or positions are not finite and in range (``liam_hf.data.checks``):
-    they would give all-zero maps, or crash on a NaN rotation, far from the row that caused it."""
+    they would give all-zero maps, or crash on a NaN rotation, far from the row that caused it.
+    """
     where = f"row {example.get('trial', '?')!r} (annotation {example.get('annotation_index', '?')})"
     start = example["start_pose"]
     for key, limit in POSE_LIMITS.items():

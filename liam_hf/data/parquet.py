@@ -155,7 +155,8 @@ def write_shards(
     features: datasets.Features = FEATURES,
 ) -> tuple[list[int], int]:
     """Write ``count`` shards of ``split`` into ``out_dir`` (one row iterable per shard), each verified by
-    reading it back; returns (rows per shard, frames in all)."""
+    reading it back; returns (rows per shard, frames in all).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sizes, frames = [], 0

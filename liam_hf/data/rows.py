@@ -22,7 +22,8 @@ def load_rows(
     """`load_alfred` rows with frames left undecoded (decoded per batch), capped at `max_episodes`.
 
     With `max_episodes`, only that many rows are read (the first ones, as in the whole split's order): the
-    split is streamed and cut, never built in full."""
+    split is streamed and cut, never built in full.
+    """
     if not source:
         raise DataError(
             "data_source is not set: pass --data_source PATH (an ALFRED json_2.1.0 folder, Parquet shards "

@@ -232,7 +232,8 @@ def _high_idx_rule(lists: pa.ListArray):
 def frame_problems(files: Sequence[str], stamp_dir: Path) -> list[BadRow]:
     """Rows whose frames are not decodable images (PIL ``verify``) or lack bytes, or whose frame count is
     neither 0 nor one per action. Each shard is checked once per version: a shard found sound leaves a
-    stamp (keyed by its path, size and mtime) in ``stamp_dir``, so later loads only ``stat`` it."""
+    stamp (keyed by its path, size and mtime) in ``stamp_dir``, so later loads only ``stat`` it.
+    """
     bad: list[BadRow] = []
     for file in files:
         stamp = stamp_dir / _stamp_name(file)

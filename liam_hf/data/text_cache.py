@@ -76,7 +76,8 @@ class TextFeatureStore:
         cls, encoder: Any, processor: Any, root: str | os.PathLike | None = None
     ) -> TextFeatureStore:
         """The store of ``encoder``'s backbone fed by ``processor`` (its fingerprint covers both) under
-        ``root`` (default ``default_text_cache_root()``)."""
+        ``root`` (default ``default_text_cache_root()``).
+        """
         fingerprint = str(encoder.clip_fingerprint(processor))
         root = Path(root) if root is not None else default_text_cache_root()
         return cls(root / fingerprint, fingerprint, int(processor.context_length))
@@ -196,7 +197,8 @@ def encode_missing(
 ) -> int:
     """Encode the distinct rows of ``ids`` (N, L) that ``store`` lacks; returns how many were encoded.
 
-    Rows are sorted by length so each batch is cut to a row length close to its own; features are float32."""
+    Rows are sorted by length so each batch is cut to a row length close to its own; features are float32.
+    """
     import torch
 
     todo = store.missing(ids)
@@ -256,7 +258,8 @@ class TextLookup:
     """Model inputs ``text_embeds`` (B, m, D) + ``text_attention_mask`` (B, m) for rows, from a store.
 
     Has the ``batch`` interface of ``FeatureLookup`` (text only): a collator given it never tokenises for the
-    text tower, and no text tower runs."""
+    text tower, and no text tower runs.
+    """
 
     def __init__(self, store: TextFeatureStore, processor: Any, granularity: str) -> None:
         if granularity not in ROW_GRANULARITIES:

@@ -1,5 +1,6 @@
 """`EvalConfig`, `PredictConfig` and `RolloutConfig`: the settings of `liam evaluate`, `liam predict` and
-`liam rollout`."""
+`liam rollout`.
+"""
 
 # ruff: noqa: RUF009  (`config_field` is dataclasses.field with a help text; ruff cannot see that)
 from __future__ import annotations
@@ -115,7 +116,8 @@ ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram")
 @dataclass
 class RolloutConfig:
     """`liam rollout`: closed-loop episodes in the synthetic environment (each policy's own actions fed
-    back), ALFRED's success, goal-condition and path-length-weighted rates beside baseline policies."""
+    back), ALFRED's success, goal-condition and path-length-weighted rates beside baseline policies.
+    """
 
     model_path: str | None = _help("saved LiamForActionPrediction folder (`liam train` output)", default=None)
     data_source: str | None = _help(

@@ -53,7 +53,8 @@ def teacher_forced_predictions(
     """(y_true, y_pred) over every real step of every row; predictions are the argmax over the 13 real
     actions with the true previous actions fed in. With `records`, one per-step record per row is appended
     to it (`liam_hf.evaluation.predictions`). `features`: a lookup serving cached text features
-    (`text_features_for`), else the text tower runs."""
+    (`text_features_for`), else the text tower runs.
+    """
     model.eval()
     device = next(model.parameters()).device
     collate = EpisodeCollator(
@@ -86,7 +87,8 @@ def teacher_forced_predictions(
 
 def text_features_for(model: torch.nn.Module, processor: Any, rows: Any) -> Any:
     """The text cache's lookup for `rows` when the model reads frozen word / sentence features without
-    frames (encoding only units no run has encoded yet), else None (the towers run in the forward pass)."""
+    frames (encoding only units no run has encoded yet), else None (the towers run in the forward pass).
+    """
     from liam_hf.data.text_cache import ROW_GRANULARITIES, text_lookup_for
 
     config = model.config
@@ -106,7 +108,7 @@ def fit_baselines(train_actions: list[list[str]], orders: list[int]) -> list[His
 def baseline_metrics(
     baselines: list[HistoryBaseline], actions: list[list[str]], max_frames: int | None = None
 ) -> dict[str, dict[str, float]]:
-    """accuracy / macro-F1 of each baseline on the (capped) action sequences of a split."""
+    """Accuracy / macro-F1 of each baseline on the (capped) action sequences of a split."""
     out = {}
     for b in baselines:
         truth, pred = [], []
@@ -141,7 +143,8 @@ def matching_accuracies(
     mixed_precision: str = "auto",
 ) -> dict[str, float]:
     """Table 1: I2A among the unique actions of batches of `pairs_per_batch` pairs; T2I (triple-stage models)
-    in batches of `episodes_per_batch` episodes capped at `max_frames` frames. Fractions in [0, 1]."""
+    in batches of `episodes_per_batch` episodes capped at `max_frames` frames. Fractions in [0, 1].
+    """
     model.eval()
     device = next(model.parameters()).device
     result: dict[str, float] = {}

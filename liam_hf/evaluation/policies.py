@@ -127,7 +127,8 @@ class ExpertPolicy(BatchPolicy):
 class RandomPolicy(BatchPolicy):
     """Uniform over the 13 real actions (`<<stop>>` included); a uniform object class (NoObject excluded)
     for interactions. Each episode has its own generator seeded by (seed, trial id), so results do not
-    depend on the batching."""
+    depend on the batching.
+    """
 
     name = "random"
 
@@ -155,7 +156,8 @@ class RandomPolicy(BatchPolicy):
 
 class HistoryPolicy(BatchPolicy):
     """The k-gram action-history baseline fed its own actions, with the most frequent train object class
-    of the chosen action (of all interactions when that action never occurs in train)."""
+    of the chosen action (of all interactions when that action never occurs in train).
+    """
 
     def __init__(self, baseline: HistoryBaseline, object_for: Mapping[str, str]) -> None:
         super().__init__()

@@ -124,7 +124,8 @@ def _rates(records: Sequence[EpisodeRecord]) -> dict[str, float]:
 
 def success_metrics(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
     """ALFRED's SR, GC and their path-length-weighted versions (fractions in [0, 1]), overall and per task
-    type, plus mean path lengths and how the episodes ended."""
+    type, plus mean path lengths and how the episodes ended.
+    """
     out: dict[str, Any] = _rates(records)
     out["ends"] = {reason: sum(r.end == reason for r in records) for reason in END_REASONS}
     by_type: dict[str, list[EpisodeRecord]] = {}
@@ -215,7 +216,8 @@ def run_policy(
     description: str | None = None,
 ) -> list[EpisodeRecord]:
     """Roll `policy` out on every trial, `num_envs` environments at a time (one batch of the policy each),
-    and return the episode records in the trials' order."""
+    and return the episode records in the trials' order.
+    """
     from tqdm.auto import tqdm
 
     if num_envs < 1:
@@ -241,7 +243,8 @@ def _pct(x: float) -> str:
 
 def rollout_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
     """Markdown tables (in %): per split, SR / GC / PLW SR / PLW GC and mean path length of every policy,
-    then SR / GC per task type."""
+    then SR / GC per task type.
+    """
     lines: list[str] = []
     for split, by_policy in results.items():
         policies = list(by_policy)
@@ -311,7 +314,8 @@ def write_rollouts(results: Mapping[str, Any], settings: Mapping[str, Any], outp
 
 def load_trials(data_source: str, split: str, max_episodes: int | None = None) -> list[Trial]:
     """The trials of a split of a synthetic ALFRED folder (one per trial, annotation 0, as the environment
-    plays them), with their expert plans; refuses Parquet / Hub sources and splits without plans."""
+    plays them), with their expert plans; refuses Parquet / Hub sources and splits without plans.
+    """
     from liam_hf.data.alfred import resolve_raw_root
     from liam_hf.data.errors import DataError
     from liam_hf.data.rows import load_rows
@@ -371,7 +375,8 @@ def _policies(cfg: RolloutConfig, model: Any, processor: Any) -> list[BatchPolic
 
 def rollout(cfg: RolloutConfig) -> dict[str, Any]:
     """Run `liam rollout`: every policy on every split; writes rollouts.json and rollouts.md into
-    cfg.output_dir and returns {split: {policy: {"metrics", "episodes"}}}."""
+    cfg.output_dir and returns {split: {policy: {"metrics", "episodes"}}}.
+    """
     from liam_hf.loading import CheckpointError, load_model
 
     cfg.validate()

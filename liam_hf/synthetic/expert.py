@@ -1,6 +1,7 @@
 """The expert's recorder: runs planned actions in a ``World`` and records what ALFRED's ``traj_data.json``
 holds (low actions with their discrete names, bounding boxes and API arguments, the subgoals of
-``high_pddl``) and the frame before each action (plus one after the last)."""
+``high_pddl``) and the frame before each action (plus one after the last).
+"""
 
 from __future__ import annotations
 
@@ -113,7 +114,8 @@ class Episode:
     # -- interactions: check the class names the instance, record, then change the world --
     def check_resolves(self, cls: str, oid: str) -> None:
         """The class of an interaction must resolve to the instance the expert means, as it will when an
-        environment replays the action by class (Retry when it would not)."""
+        environment replays the action by class (Retry when it would not).
+        """
         try:
             inst = resolve(self.world, cls)
         except ActionFailed as failure:

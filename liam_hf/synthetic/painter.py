@@ -246,7 +246,8 @@ def render_frame(
     background: Color = (205, 205, 212),
 ) -> Image.Image:
     """Render one frame: floor (corners, quads of corner indices), walls (never overlap from inside a convex room), groups far to near,
-    then 2D overlay rectangles (the held object)."""
+    then 2D overlay rectangles (the held object).
+    """
     painter = Painter(camera, background)
     painter.tiles(*floor_tiles)
     for poly, color in walls:

@@ -192,7 +192,8 @@ def best_horizon(fp: FloorPlan, state: tuple[int, int, int], aim: tuple[float, f
 
 def turn_word(actions: list[str], fp: FloorPlan, start: tuple[int, int, int], target: Target) -> str:
     """How the navigation step starts, for its instruction: the turns before the first step ahead
-    ("left", "right", "behind" for two turns), "ahead" when it walks off straight away."""
+    ("left", "right", "behind" for two turns), "ahead" when it walks off straight away.
+    """
     lead = []
     for a in actions:
         if a == "MoveAhead":

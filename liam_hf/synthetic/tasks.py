@@ -155,7 +155,8 @@ def _setup(fp: FloorPlan, rng: np.random.Generator, task_type: str) -> Setup:
 @dataclass
 class Expert:
     """The subgoals the expert chains (goto, pick up, put), recorded in an episode with their language;
-    ``rng`` draws the expert's choices."""
+    ``rng`` draws the expert's choices.
+    """
 
     ep: Episode
     rng: np.random.Generator

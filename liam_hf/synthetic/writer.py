@@ -1,6 +1,7 @@
 """Writing the synthetic mini-ALFRED: floor plans, trials per split, ``traj_data.json`` in ALFRED's
 ``json_2.1.0`` layout with raw frames, and the per-floor-plan layout files; plus ``tree_digest`` for
-determinism checks."""
+determinism checks.
+"""
 
 from __future__ import annotations
 
@@ -67,7 +68,8 @@ def _trial_json(
 
 def _write_layouts(fp: FloorPlan, out: Path) -> None:
     """ALFRED's per-floor-plan layout files (reachable positions, object classes, openable receptacles) and
-    the synthetic room itself (``FloorPlanN-synthetic.json``, which environments rebuild the world from)."""
+    the synthetic room itself (``FloorPlanN-synthetic.json``, which environments rebuild the world from).
+    """
     (out / SYNTHETIC_FILE.format(number=fp.number)).write_text(
         json.dumps(floor_plan_to_json(fp), sort_keys=True)
     )
@@ -100,7 +102,7 @@ def _write_layouts(fp: FloorPlan, out: Path) -> None:
 
 
 def _assign(n: int, rng: np.random.Generator, floor_plans: list[FloorPlan]) -> list[tuple[FloorPlan, str]]:
-    """n (floor plan, task type) pairs, cycling through floor plans and their tasks for balance."""
+    """N (floor plan, task type) pairs, cycling through floor plans and their tasks for balance."""
     out = []
     order = list(range(len(floor_plans)))
     for k in range(n):
@@ -220,7 +222,8 @@ def _write_trial_task(task: tuple) -> None:
 def _write_trial(split_dir: Path, n: int, fp: FloorPlan, task_type: str, seed: np.random.SeedSequence,
                  n_ann: int, render: bool) -> None:  # fmt: skip
     """Make trial number ``n`` (up to 50 attempts) and write its folder: traj_data.json and raw_images/
-    (its files depend only on the arguments)."""
+    (its files depend only on the arguments).
+    """
     rng = np.random.default_rng(seed)
     world_seed = int(rng.integers(1 << 31))  # the trial's scene.random_seed: the world's own randomness
     for attempt in range(50):

@@ -736,7 +736,8 @@ def _save_model(folder: Path, model: Any, processor: Any, cfg: TrainConfig) -> N
 
 def _reseed(seed: int, step: int, micro_index: int) -> None:
     """Seed dropout for micro-batch `micro_index` (global, over all processes) of step `step`: the same
-    micro-batch gets the same randomness whatever the process layout, and a resumed run replays exactly."""
+    micro-batch gets the same randomness whatever the process layout, and a resumed run replays exactly.
+    """
     torch.manual_seed((seed * 1_000_003 + step * 1009 + micro_index) % (2**63 - 1))
 
 
@@ -744,7 +745,8 @@ def _global_counts(
     micro: list[dict[str, torch.Tensor]], model: Any, accelerator: Any
 ) -> dict[str, torch.Tensor]:
     """Step counts of each loss term over every micro-batch of every process (the global batch), by the
-    model's own rule (`loss_masks`); needed before the first backward, so read from the labels alone."""
+    model's own rule (`loss_masks`); needed before the first backward, so read from the labels alone.
+    """
     totals: dict[str, torch.Tensor] = {}
     for batch in micro:
         masks = model.loss_masks(batch["labels"], batch.get("object_labels"), batch.get("step_mask"))

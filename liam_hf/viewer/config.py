@@ -13,7 +13,8 @@ from liam_hf.config_files import config_field as _help
 @dataclass
 class ViewConfig:
     """`liam view`: self-contained HTML pages per episode (and an index) of a dataset split, of the saved
-    predictions of `liam evaluate --save_predictions`, or of the rollouts of `liam rollout`."""
+    predictions of `liam evaluate --save_predictions`, or of the rollouts of `liam rollout`.
+    """
 
     data_source: str | None = _help(
         "ALFRED json_2.1.0 folder, Parquet folder or Hub dataset id (for predictions / rollouts: the "

@@ -64,7 +64,7 @@ def frame_data_uri(frame: Image.Image, size: int = 300, quality: int = 75) -> st
 
 
 def quantize_maps(maps: np.ndarray) -> np.ndarray:
-    """float maps in [0, 1] -> uint8 (value * 255, rounded), same shape."""
+    """Float maps in [0, 1] -> uint8 (value * 255, rounded), same shape."""
     return np.rint(np.clip(np.asarray(maps, dtype=np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 

@@ -40,7 +40,8 @@ def script_json(obj: Any) -> str:
 
 def step_status(ep: ViewEpisode, t: int) -> str:
     """Strip class of step t: ok, bad (action differs, or failed in a rollout), objbad (object differs on an
-    interaction), none (nothing to compare)."""
+    interaction), none (nothing to compare).
+    """
     pred = ep.prediction
     if pred is None and ep.source == "rollout":
         return "bad" if t in ep.failures else "ok"
