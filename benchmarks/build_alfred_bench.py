@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Measure the data pipeline on the real annotations (docs/design.md 4, issue 3): writes benchmarks/build_alfred_bench.json.
+"""Measure the data pipeline on the real annotations (docs/design.md 4, issue 3).
+
+Writes benchmarks/build_alfred_bench.json.
 
 1. Converting all train + valid annotations to Parquet with datasets_scripts/build_alfred.py, in a child
    process under ``/usr/bin/time -v`` (wall time and peak RSS; limits: 10 min, 4 GB).

@@ -1,5 +1,7 @@
-"""Closed-loop rollout speed: a trained LIAM on N trials of a synthetic split, all environments stepped at
-once and the model batched over their episodes on its key/value cache (`liam rollout`'s loop).
+"""Closed-loop rollout speed.
+
+A trained LIAM on N trials of a synthetic split, all environments stepped at once and the model batched over
+their episodes on its key/value cache (`liam rollout`'s loop).
 
 Reports the wall time of the whole rollout (goal: 40 valid_unseen trials of the demo model within 2 minutes
 on the 2-vCPU development machine), split into the environment's time (world update and rendering of the

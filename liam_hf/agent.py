@@ -118,8 +118,9 @@ class LiamAgent:
         self.episodes = self.model.start_episode(**inputs)
 
     def keep(self, positions: Sequence[int]) -> None:
-        """Keep only the episodes at `positions` of the current batch (in that order); finished episodes
-        dropped this way cost nothing in later steps.
+        """Keep only the episodes at `positions` of the current batch (in that order).
+
+        Finished episodes dropped this way cost nothing in later steps.
         """
         if self.episodes is None:
             raise RuntimeError("call reset_batch(instructions) before keep()")
@@ -207,12 +208,11 @@ class LiamAgent:
     ) -> list[AgentStep]:
         """Choose the next action of every episode of the batch (one entry per episode, in batch order).
 
-        Args:
-            frames: the current egocentric frames (PIL image, HxWx3 uint8 array, or a CLIP-preprocessed
-                (3, S, S) tensor); None when the model has use_images=False.
-            semantic_maps: the maps of this step, (C, H, W) with H, W multiples of 60; None when use_map=False.
-            previous_actions: a_{t-1} (names or ids) to feed instead of the agent's own previous predictions
-                (teacher forcing); must be None at the first step.
+        Args: frames: the current egocentric frames (PIL image, HxWx3 uint8 array, or a CLIP-preprocessed (3,
+            S, S) tensor); None when the model has use_images=False. semantic_maps: the maps of this step, (C,
+            H, W) with H, W multiples of 60; None when use_map=False. previous_actions: a_{t-1} (names or ids)
+            to feed instead of the agent's own previous predictions (teacher forcing); must be None at the
+            first step.
         """
         if self.episodes is None:
             raise RuntimeError("call reset(instruction) before act()")

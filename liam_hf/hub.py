@@ -1,4 +1,6 @@
-"""Hugging Face Hub plumbing (docs/design.md 3): Auto* registration, the remote-code folder, the model card, push.
+"""Hugging Face Hub plumbing (docs/design.md 3).
+
+Auto* registration, the remote-code folder, the model card, push.
 
 `save_model_folder` writes what a Hub repo holds: safetensors weights, `config.json` with an `auto_map`,
 the remote code (`configuration_liam.py`, `modeling_liam.py`, `processing_liam.py`) beside them, the
@@ -404,9 +406,11 @@ def save_model_folder(
     results: Mapping[str, Mapping[str, float]] | None = None,
     **card_kwargs: Any,
 ) -> Path:
-    """Write a complete Hub folder: weights (safetensors), config with auto_map, remote code, processor,
-    README.md (and `attachments=[...]`: files copied under media/ and shown in the card).
-    `processor=None` builds the matching `LiamProcessor` from the model's config.
+    """Write a complete Hub folder.
+
+    Weights (safetensors), config with auto_map, remote code, processor, README.md (and `attachments=[...]`:
+    files copied under media/ and shown in the card). `processor=None` builds the matching `LiamProcessor`
+    from the model's config.
     """
     if processor is None:
         from liam_hf.processing.processing_liam import LiamProcessor

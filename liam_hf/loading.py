@@ -19,7 +19,8 @@ TRAINING_CONFIG_FILE = "training_config.json"
 
 
 class CheckpointError(ValueError):
-    """A saved model folder or training checkpoint that cannot be used (missing, incomplete, another model)."""
+    """A saved model folder or training checkpoint that cannot be used (missing, incomplete, another model).
+    """
 
 
 def read_model_folder(path: str | Path) -> dict[str, Any]:

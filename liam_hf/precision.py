@@ -40,8 +40,10 @@ def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> frozenset[str] | None:
 def native_bf16(
     device_type: str, *, flags: Iterable[str] | None = None, cuda_bf16: bool | None = None
 ) -> tuple[bool, str]:
-    """(whether bf16 is native on this device, why). ``flags`` / ``cuda_bf16`` are for tests; by default
-    the CPU flags come from /proc/cpuinfo and CUDA's answer from torch.
+    """(whether bf16 is native on this device, why).
+
+    ``flags`` / ``cuda_bf16`` are for tests; by default the CPU flags come from /proc/cpuinfo and CUDA's
+    answer from torch.
     """
     if device_type == "cuda":
         if cuda_bf16 is None:
@@ -92,8 +94,9 @@ def _resolve_once(requested: str, device_type: str) -> str:
 
 
 def resolve_precision(requested: str, device_type: str | None = None) -> str:
-    """The precision to run with on this machine ("no" | "bf16" | "fp16"); "auto" is decided once per
-    process and device and logged.
+    """The precision to run with on this machine ("no" | "bf16" | "fp16").
+
+    "auto" is decided once per process and device and logged.
     """
     if requested not in PRECISIONS:
         raise ValueError(f"mixed_precision must be one of {', '.join(PRECISIONS)}, got {requested!r}")

@@ -65,7 +65,8 @@ VALUE_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
 
 
 def _check_ranges(values: dict[str, Any]) -> None:
-    """Every numeric field within VALUE_RANGES (finite, of the right kind), the temperature inside its clamp."""
+    """Every numeric field within VALUE_RANGES (finite, of the right kind), the temperature inside its clamp.
+    """
     import math
 
     for name, (low, high, open_low) in VALUE_RANGES.items():
@@ -86,34 +87,29 @@ class LiamConfig(PretrainedConfig):
     The defaults are the paper's. `clip_model_config` is the open_clip model config dict (looked up from
     `clip_model_name` when None) and is saved with the model, so the architecture rebuilds offline.
 
-    Args:
-        clip_model_name: open_clip model name (informative once `clip_model_config` is set).
+    Args: clip_model_name: open_clip model name (informative once `clip_model_config` is set).
         clip_model_config: open_clip model config dict (`embed_dim`, `vision_cfg`, `text_cfg`, ...).
-        clip_pretrained: the open_clip pretrained tag or checkpoint file the CLIP weights came from (recorded only;
-            nothing is downloaded by the config or the model constructor).
-        clip_preprocess_cfg: image preprocessing of the pretrained tag (`size`, `mean`, `std`, ...), if any.
-        hidden_size, num_hidden_layers, num_attention_heads, intermediate_size: the fusion Transformer.
-        hidden_act: feed-forward activation of the fusion Transformer ("relu" as torch's / E.T.'s encoder).
-        dropout: dropout of the fusion Transformer (residual branches, feed-forward) and of its input.
-        attention_dropout: dropout on the attention weights.
-        adapter_hidden_size, adapter_dropout: the adapter's bottleneck branch (256, 0.5).
-        use_map, map_channels, map_size: semantic-map input (C x 60 x 60).
-        use_images: False replaces every frame feature by one learned vector (data without pixels).
-        use_language: False ignores any language input (the actions-only ablation).
-        language_granularity: "word", "sentence" or "token" (docs/design.md, section 1.2).
-        num_input_actions: how many previous action tokens a step attends to (0 = all).
-        object_loss_weight, progress_loss_weight: loss weights (0.1 each).
-        object_loss_steps: "interaction" (E.T., default) or "all" (also NoObject steps).
-        pretraining_stage: "image-action" (stage 1) or "triple" (stage 2).
-        triple_alpha: stage-2 weight of the image-action loss, `L = (1 - a) L_TI + a L_IA`.
-        temperature_init, temperature_min, temperature_max: the image-action temperature and its clamp.
-        freeze_clip: keep the CLIP towers frozen (and in eval mode) in LiamForActionPrediction.
-        action_names: the action vocabulary (ids are positions), ending with `<<stop>>`, then `<<pad>>`;
-            ALFRED's 14 actions by default. `id2label` / `label2id` are these names.
+        clip_pretrained: the open_clip pretrained tag or checkpoint file the CLIP weights came from (recorded
+        only; nothing is downloaded by the config or the model constructor). clip_preprocess_cfg: image
+        preprocessing of the pretrained tag (`size`, `mean`, `std`, ...), if any. hidden_size,
+        num_hidden_layers, num_attention_heads, intermediate_size: the fusion Transformer. hidden_act:
+        feed-forward activation of the fusion Transformer ("relu" as torch's / E.T.'s encoder). dropout:
+        dropout of the fusion Transformer (residual branches, feed-forward) and of its input.
+        attention_dropout: dropout on the attention weights. adapter_hidden_size, adapter_dropout: the
+        adapter's bottleneck branch (256, 0.5). use_map, map_channels, map_size: semantic-map input (C x 60 x
+        60). use_images: False replaces every frame feature by one learned vector (data without pixels).
+        use_language: False ignores any language input (the actions-only ablation). language_granularity:
+        "word", "sentence" or "token" (docs/design.md, section 1.2). num_input_actions: how many previous
+        action tokens a step attends to (0 = all). object_loss_weight, progress_loss_weight: loss weights (0.1
+        each). object_loss_steps: "interaction" (E.T., default) or "all" (also NoObject steps).
+        pretraining_stage: "image-action" (stage 1) or "triple" (stage 2). triple_alpha: stage-2 weight of the
+        image-action loss, `L = (1 - a) L_TI + a L_IA`. temperature_init, temperature_min, temperature_max:
+        the image-action temperature and its clamp. freeze_clip: keep the CLIP towers frozen (and in eval
+        mode) in LiamForActionPrediction. action_names: the action vocabulary (ids are positions), ending with
+        `<<stop>>`, then `<<pad>>`; ALFRED's 14 actions by default. `id2label` / `label2id` are these names.
         object_names: the object vocabulary, starting with `NoObject`; E.T.'s 82 classes by default.
-        interaction_actions: the actions that act on an object (the object loss counts their steps);
-            ALFRED's seven by default.
-        max_position_embeddings: length of the sinusoidal position table (E.T.: 1250).
+        interaction_actions: the actions that act on an object (the object loss counts their steps); ALFRED's
+        seven by default. max_position_embeddings: length of the sinusoidal position table (E.T.: 1250).
     """
 
     model_type = "liam"
@@ -267,8 +263,10 @@ def _vocabularies(
     interaction_actions: Sequence[str] | None,
     kwargs: dict[str, Any],
 ) -> tuple[list[str], list[str], list[str]]:
-    """The checked vocabularies of a config; pops and checks `id2label` / `label2id` and the counts of
-    older saved configs from `kwargs`, so a config.json that disagrees with its own names fails here.
+    """The checked vocabularies of a config.
+
+    Pops and checks `id2label` / `label2id` and the counts of older saved configs from `kwargs`, so a
+    config.json that disagrees with its own names fails here.
     """
     id2label = kwargs.pop("id2label", None)
     label2id = kwargs.pop("label2id", None)

@@ -1,5 +1,7 @@
-"""LIAM models (docs/design.md 1): CLIP encoders, adapters, the fusion Transformer with a key/value cache,
-the action-prediction heads and the two contrastive pre-training objectives.
+"""LIAM models (docs/design.md 1).
+
+CLIP encoders, adapters, the fusion Transformer with a key/value cache, the action-prediction heads and the
+two contrastive pre-training objectives.
 
 Copied beside saved weights as remote code: imports only torch, transformers, open_clip and this package
 (relative imports).
@@ -92,7 +94,10 @@ def rebuild_open_clip_buffers(clip: nn.Module) -> None:
 
 
 def load_open_clip_state_dict(path: str) -> dict[str, torch.Tensor]:
-    """Read an open_clip checkpoint file: safetensors, or `torch.load(weights_only=True)` (never a free pickle)."""
+    """Read an open_clip checkpoint file.
+
+    Safetensors, or `torch.load(weights_only=True)` (never a free pickle).
+    """
     from open_clip.factory import load_state_dict
 
     try:
@@ -253,8 +258,10 @@ class LiamMapEncoder(nn.Module):
 
 
 class LiamImageActionFusion(nn.Module):
-    """The pair fusion `f` of docs/design.md 1.6: two frame embeddings as 2 channels of a Conv1d(2, h, 3) + LeakyReLU
-    plus a residual Conv1d(2, h, 1), averaged over the feature axis: (N, D), (N, D) -> (N, h).
+    """The pair fusion `f` of docs/design.md 1.6.
+
+    Two frame embeddings as 2 channels of a Conv1d(2, h, 3) + LeakyReLU plus a residual Conv1d(2, h, 1),
+    averaged over the feature axis: (N, D), (N, D) -> (N, h).
     """
 
     def __init__(self, config: LiamConfig) -> None:
@@ -367,8 +374,10 @@ class LiamAttention(nn.Module):
         past_value: torch.Tensor | None = None,
         eager: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(output, keys, values, attention weights or None): SDPA, or the eager softmax when `eager`
-        (`attn_implementation="eager"`, or attention weights asked for).
+        """(output, keys, values, attention weights or None).
+
+        SDPA, or the eager softmax when `eager` (`attn_implementation="eager"`, or attention weights asked
+        for).
         """
         batch, length, width = hidden_states.shape
 
@@ -521,8 +530,10 @@ def _check_extra_kwargs(kwargs: dict[str, Any]) -> None:
 
 
 class _Language(NamedTuple):
-    """The language of a forward call: CLIP features (B, m, D_clip) and mask (None when cached), its
-    length per episode (B,), the index of the first new step and the batch size.
+    """The language of a forward call.
+
+    CLIP features (B, m, D_clip) and mask (None when cached), its length per episode (B,), the index of the
+    first new step and the batch size.
     """
 
     features: torch.Tensor | None
@@ -563,8 +574,10 @@ class LiamPreTrainedModel(PreTrainedModel):
     # --- init and loading ----------------------------------------------------------------------
 
     def _init_weights(self, module: nn.Module) -> None:
-        """LIAM's own modules: normal(0, initializer_range) / LayerNorm (1, 0); open_clip modules keep their own
-        initialisation, except the non-persistent causal mask, rebuilt here (it is not saved).
+        """LIAM's own modules.
+
+        normal(0, initializer_range) / LayerNorm (1, 0); open_clip modules keep their own initialisation,
+        except the non-persistent causal mask, rebuilt here (it is not saved).
         """
         std = self.config.initializer_range
         if getattr(module, "_liam_clip_module", False):
@@ -591,8 +604,9 @@ class LiamPreTrainedModel(PreTrainedModel):
 
     @classmethod
     def from_pretrained(cls, *args: Any, allow_missing_weights: bool = False, **kwargs: Any) -> Any:
-        """`PreTrainedModel.from_pretrained`, then open_clip's non-persistent buffers are rebuilt. Weights
-        whose shapes do not fit the config (another vocabulary or size) fail, naming the vocabularies.
+        """`PreTrainedModel.from_pretrained`, then open_clip's non-persistent buffers are rebuilt.
+
+        Weights whose shapes do not fit the config (another vocabulary or size) fail, naming the vocabularies.
 
         Strict: a checkpoint with missing or unexpected tensors is a ValueError naming them (transformers
         would only warn and initialise the missing ones randomly), unless `allow_missing_weights=True` asks
@@ -720,8 +734,9 @@ class LiamPreTrainedModel(PreTrainedModel):
     def encode_frames(
         self, pixel_values: torch.Tensor, step_mask: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """CLIP features of an episode batch: (B, T, 3, S, S) -> (B, T, D_clip); padded steps give zeros
-        (and are not encoded).
+        """CLIP features of an episode batch.
+
+        (B, T, 3, S, S) -> (B, T, D_clip); padded steps give zeros (and are not encoded).
         """
         size = self.config.image_size
         if pixel_values.ndim != 5 or tuple(pixel_values.shape[2:]) != (3, size, size):
@@ -850,9 +865,10 @@ class LiamStepOutput(ModelOutput):
 
 
 class LiamEpisodes:
-    """A batch of episodes run in lockstep by `start_episode` / `step`: the key/value cache (language
-    encoded once, then the tokens of each step appended), the step count and each episode's last action.
-    `keep(index)` drops finished episodes so later steps cost nothing for them.
+    """A batch of episodes run in lockstep by `start_episode` / `step`.
+
+    The key/value cache (language encoded once, then the tokens of each step appended), the step count and
+    each episode's last action. `keep(index)` drops finished episodes so later steps cost nothing for them.
     """
 
     def __init__(self, cache: LiamCache, max_positions: int) -> None:
@@ -894,9 +910,11 @@ class LiamEpisodes:
 
 
 class LiamSteppingMixin:
-    """`start_episode` / `step`: the step-by-step policy shipped with the model (remote code), batched over
-    episodes. Runs in eval mode without changing the caller's train / eval mode, without gradients, with
-    the inputs cast to the model's dtype.
+    """`start_episode` / `step`.
+
+    The step-by-step policy shipped with the model (remote code), batched over episodes. Runs in eval mode
+    without changing the caller's train / eval mode, without gradients, with the inputs cast to the model's
+    dtype.
     """
 
     @torch.no_grad()
@@ -906,8 +924,10 @@ class LiamSteppingMixin:
         text_attention_mask: torch.Tensor | None = None,
         text_embeds: torch.FloatTensor | None = None,
     ) -> LiamEpisodes:
-        """Encode the instructions of B episodes once: input_ids (B, L, 77) as the processor gives them for
-        `instructions=[...]` (or text_embeds (B, m, D_clip) with text_attention_mask).
+        """Encode the instructions of B episodes once.
+
+        input_ids (B, L, 77) as the processor gives them for `instructions=[...]` (or text_embeds (B, m,
+        D_clip) with text_attention_mask).
         """
         if text_embeds is not None:
             text_embeds = text_embeds.to(self.dtype)
@@ -923,8 +943,9 @@ class LiamSteppingMixin:
     def _previous_actions(
         self, episodes: LiamEpisodes, previous_action_ids: torch.Tensor | None, device: torch.device
     ) -> torch.Tensor:
-        """(B,) the action token of a_{t-1} for the new step: pad at step 0, the given ids (checked), or the
-        episodes' own last chosen actions.
+        """(B,) the action token of a_{t-1} for the new step.
+
+        Pad at step 0, the given ids (checked), or the episodes' own last chosen actions.
         """
         pad = self.config.pad_action_id
         batch, t = episodes.batch_size, episodes.num_steps
@@ -1020,9 +1041,11 @@ class LiamSteppingMixin:
 
 
 class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
-    """LIAM (docs/design.md 1.1-1.5): language, frames, previous actions and semantic maps fused by a Transformer
-    encoder; action, object and goal-progress heads read at the frame tokens. Runs on a key/value cache
-    (`use_cache` / `past_key_values`) for step-by-step agents.
+    """LIAM (docs/design.md 1.1-1.5).
+
+    Language, frames, previous actions and semantic maps fused by a Transformer encoder; action, object and
+    goal-progress heads read at the frame tokens. Runs on a key/value cache (`use_cache` / `past_key_values`)
+    for step-by-step agents.
     """
 
     _tied_weights_keys = {"action_decoder.weight": "action_embeddings.weight"}  # noqa: RUF012
@@ -1086,8 +1109,10 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     def from_pretraining(
         cls, path_or_model: str | os.PathLike | LiamForContrastivePretraining, **config_kwargs: Any
     ) -> LiamForActionPrediction:
-        """Initialise from a pre-training model (or its saved folder): its CLIP weights and action embedding;
-        everything else random. Keyword arguments override the configuration (not the CLIP architecture).
+        """Initialise from a pre-training model (or its saved folder).
+
+        Its CLIP weights and action embedding; everything else random. Keyword arguments override the
+        configuration (not the CLIP architecture).
         """
         source = path_or_model
         if not isinstance(source, LiamForContrastivePretraining):
@@ -1199,25 +1224,21 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     ) -> LiamActionOutput | tuple:
         r"""Predict actions, objects and progress at every step.
 
-        Args:
-            input_ids: (B, L, 77) CLIP token ids, one text unit per row (word / sentence granularity) or chunks of
-                the joined instruction (token granularity); all-zero rows are padding.
-            text_embeds: (B, m, D_clip) precomputed language features (see `encode_language`), with
-                text_attention_mask (B, m), 1 = real.
-            pixel_values: (B, T, 3, S, S) CLIP-normalised frames, or image_embeds (B, T, D_clip).
+        Args: input_ids: (B, L, 77) CLIP token ids, one text unit per row (word / sentence granularity) or
+            chunks of the joined instruction (token granularity); all-zero rows are padding. text_embeds: (B,
+            m, D_clip) precomputed language features (see `encode_language`), with text_attention_mask (B, m),
+            1 = real. pixel_values: (B, T, 3, S, S) CLIP-normalised frames, or image_embeds (B, T, D_clip).
             action_ids: (B, T) a_0..a_{T-1} (padded with config.pad_action_id); step t attends to the action
-                tokens of a_{t-k}..a_{t-1}. The token of a_{T-1} influences no output at steps <= T-1; with
-                `use_cache` it is kept pending in the cache and appended with the next step.
-            maps: (B, T, C, 60, 60) semantic maps (use_map=True).
-            step_mask: (B, T) 1 = real step (None = all real).
-            labels, object_labels: (B, T) targets, IGNORE_INDEX (-100) and pad ignored.
-            previous_action_ids: cached stepping: (B, T) a_{t-1} for each new step t, instead of action_ids (the
-                entry of step 0 is ignored). Teacher forcing or the agent's own previous prediction.
-            use_cache: return the key/value cache (`past_key_values`) to continue step by step.
-            past_key_values: a LiamCache from an earlier call: the inputs are then the next steps only (no
-                language inputs); outputs equal those of the full forward pass.
-            output_attentions: also return each layer's attention weights (B, heads, N_new, N_keys); they are
-                computed with the eager attention for that call (SDPA does not return them).
+            tokens of a_{t-k}..a_{t-1}. The token of a_{T-1} influences no output at steps <= T-1; with
+            `use_cache` it is kept pending in the cache and appended with the next step. maps: (B, T, C, 60,
+            60) semantic maps (use_map=True). step_mask: (B, T) 1 = real step (None = all real). labels,
+            object_labels: (B, T) targets, IGNORE_INDEX (-100) and pad ignored. previous_action_ids: cached
+            stepping: (B, T) a_{t-1} for each new step t, instead of action_ids (the entry of step 0 is
+            ignored). Teacher forcing or the agent's own previous prediction. use_cache: return the key/value
+            cache (`past_key_values`) to continue step by step. past_key_values: a LiamCache from an earlier
+            call: the inputs are then the next steps only (no language inputs); outputs equal those of the
+            full forward pass. output_attentions: also return each layer's attention weights (B, heads, N_new,
+            N_keys); they are computed with the eager attention for that call (SDPA does not return them).
             output_hidden_states: also return the fusion input and each layer's output (B, N_new, hidden).
         """
         _check_extra_kwargs(kwargs)
@@ -1420,8 +1441,10 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         valid: torch.Tensor,
         cache: LiamCache | None,
     ) -> _Tokens:
-        """The new tokens `[language ; frames ; actions ; maps]` (docs/design.md 1.3): embeddings
-        plus modality type and sinusoidal position, normalised, with the metadata of the attention rule.
+        """The new tokens `[language ; frames ; actions ; maps]` (docs/design.md 1.3).
+
+        Embeddings plus modality type and sinusoidal position, normalised, with the metadata of the attention
+        rule.
         """
         config, device = self.config, self.token_type_embeddings.weight.device
         dtype = self.token_type_embeddings.weight.dtype
@@ -1464,8 +1487,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     def _run_layers(
         self, tokens: _Tokens, cache: LiamCache | None, use_cache: bool, attentions: bool, hidden_states: bool
     ) -> _LayerOutput:
-        """Run every layer for the new tokens against the cached and new keys (docs/design.md 1.4's
-        mask); append their keys, values and metadata to the cache (a new one with `use_cache`).
+        """Run every layer for the new tokens against the cached and new keys (docs/design.md 1.4's mask).
+
+        Append their keys, values and metadata to the cache (a new one with `use_cache`).
         """
         past_len = cache.get_seq_length() if cache is not None else 0
         if cache is not None and past_len:
@@ -1502,7 +1526,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     def _heads(
         self, frame_hidden: torch.Tensor, frame_features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Action logits (tied decoder), object logits (with the raw frame skip) and progress at the frames."""
+        """Action logits (tied decoder), object logits (with the raw frame skip) and progress at the frames.
+        """
         dtype = self.token_type_embeddings.weight.dtype
         action_logits = self.action_decoder(self.action_head(frame_hidden))
         object_logits = self.object_head(frame_hidden + self.object_skip(frame_features.to(dtype=dtype)))
@@ -1536,9 +1561,11 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         object_labels: torch.Tensor | None = None,
         step_mask: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """(B, T) bool: the steps each loss term counts (docs/design.md 1.5). The one place of the
-        rule: actions at real, labelled, non-pad steps; objects at labelled steps of the interaction
-        actions (or every labelled step with object_loss_steps="all"); progress at every real step.
+        """(B, T) bool: the steps each loss term counts (docs/design.md 1.5).
+
+        The one place of the rule: actions at real, labelled, non-pad steps; objects at labelled steps of the
+        interaction actions (or every labelled step with object_loss_steps="all"); progress at every real
+        step.
         """
         config = self.config
         valid = torch.ones_like(labels, dtype=torch.bool) if step_mask is None else step_mask.bool()
@@ -1564,8 +1591,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         object_labels: torch.Tensor | None,
         step_mask: torch.Tensor,
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Each loss term as (sum over its steps, number of steps), unweighted. Progress only for full
-        episodes (`progress` None on a cache: its target needs the episode length).
+        """Each loss term as (sum over its steps, number of steps), unweighted.
+
+        Progress only for full episodes (`progress` None on a cache: its target needs the episode length).
         """
         labels = labels.to(action_logits.device)
         masks = self.loss_masks(labels, object_labels, step_mask)
@@ -1620,9 +1648,10 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         self._apply_stage()
 
     def _apply_stage(self) -> None:
-        """Stage 1 trains the image tower, the fusion and the action embedding (docs/design.md 5.1): the text tower
-        and CLIP's logit scale get no gradient there, so they are frozen (which also keeps DDP from waiting
-        for their gradients). Stage 2 trains both towers.
+        """Stage 1 trains the image tower, the fusion and the action embedding (docs/design.md 5.1).
+
+        The text tower and CLIP's logit scale get no gradient there, so they are frozen (which also keeps DDP
+        from waiting for their gradients). Stage 2 trains both towers.
         """
         image_action = self.config.pretraining_stage == "image-action"
         for name, param in self.clip.named_parameters():
@@ -1634,7 +1663,10 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         self._apply_stage()
 
     def clamp_temperature(self) -> None:
-        """Clamp the image-action temperature to [temperature_min, temperature_max]; call after optimizer.step."""
+        """Clamp the image-action temperature to [temperature_min, temperature_max].
+
+        Call after optimizer.step.
+        """
         with torch.no_grad():
             self.temperature.clamp_(self.config.temperature_min, self.config.temperature_max)
 
@@ -1692,12 +1724,11 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
     ) -> LiamContrastiveOutput | tuple:
         r"""Contrastive losses and matching accuracies.
 
-        Args:
-            pixel_values: (B, T, 3, S, S) episode frames (pairs are consecutive frames), or image_embeds (B, T, D).
-            action_ids: (B, T) a_t between frame t and frame t+1 (stop and pad make no pair).
-            step_mask: (B, T) 1 = real step.
-            input_ids: (B, L, 77) instruction rows (triple stage; all-zero rows = padding), or text_embeds
-                (B, m, D) with text_attention_mask (B, m): one pooled embedding per row.
+        Args: pixel_values: (B, T, 3, S, S) episode frames (pairs are consecutive frames), or image_embeds (B,
+            T, D). action_ids: (B, T) a_t between frame t and frame t+1 (stop and pad make no pair).
+            step_mask: (B, T) 1 = real step. input_ids: (B, L, 77) instruction rows (triple stage; all-zero
+            rows = padding), or text_embeds (B, m, D) with text_attention_mask (B, m): one pooled embedding
+            per row.
         """
         _check_extra_kwargs(kwargs)
         config = self.config
@@ -1738,7 +1769,8 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         action_ids: torch.Tensor | None,
         step_mask: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Checked (B, T, D_clip) frame features (encoded pixels or the given embeddings) and (B, T) validity."""
+        """Checked (B, T, D_clip) frame features (encoded pixels or the given embeddings) and (B, T) validity.
+        """
         if action_ids is None or action_ids.ndim != 2:
             raise ValueError(f"action_ids (B, T) are required; got {_shape(action_ids)}")
         if (pixel_values is None) == (image_embeds is None):

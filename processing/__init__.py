@@ -1,4 +1,7 @@
-"""LIAM processor and the ALFRED vocabularies (docs/design.md 3, 6): self-contained, copied beside saved weights."""
+"""LIAM processor and the ALFRED vocabularies (docs/design.md 3, 6).
+
+Self-contained, copied beside saved weights.
+"""
 
 from .processing_liam import *
 from .processing_liam import LiamProcessor, __all__  # noqa: F401

@@ -91,7 +91,8 @@ _SENTENCE_BOUNDARY = re.compile(r"(?<=[.!?])\s+")
 
 
 def clean_text(text: str) -> str:
-    """Clean text exactly as open_clip's default CLIP tokenizer does (ftfy, HTML unescape, white space, lower)."""
+    """Clean text exactly as open_clip's default CLIP tokenizer does (ftfy, HTML unescape, white space, lower).
+    """
     from open_clip.tokenizer import basic_clean, whitespace_clean
 
     return whitespace_clean(basic_clean(text)).lower()
@@ -276,8 +277,10 @@ class LiamProcessor(ProcessorMixin):
         action_names: Sequence[str] | None = None,
         object_names: Sequence[str] | None = None,
     ) -> LiamProcessor:
-        """Build offline from an open_clip model name (or its config dict); `pretrained` (a tag) only
-        selects that tag's image statistics, nothing is downloaded. The vocabularies default to ALFRED's.
+        """Build offline from an open_clip model name (or its config dict).
+
+        `pretrained` (a tag) only selects that tag's image statistics, nothing is downloaded. The vocabularies
+        default to ALFRED's.
         """
         if clip_model_config is None:
             import open_clip
@@ -304,8 +307,10 @@ class LiamProcessor(ProcessorMixin):
 
     @classmethod
     def from_config(cls, config: Any) -> LiamProcessor:
-        """Build the processor that matches a `LiamConfig`: its backbone config (with the pretrained tag's
-        image statistics), language granularity, map channels (None when `use_map` is off) and vocabularies.
+        """Build the processor that matches a `LiamConfig`.
+
+        Its backbone config (with the pretrained tag's image statistics), language granularity, map channels
+        (None when `use_map` is off) and vocabularies.
         """
         clip_model_config = dict(getattr(config, "clip_model_config", None) or {}) or None
         pretrained = getattr(config, "clip_pretrained", None)
@@ -332,8 +337,9 @@ class LiamProcessor(ProcessorMixin):
         return {key: getattr(self, key) for key in (*keys, "context_length")}
 
     def check_config(self, config: Any) -> None:
-        """Fail fast unless this processor makes inputs for a model with `config` (a `LiamConfig`): the
-        same action and object vocabularies, language granularity, token length, image size and map
+        """Fail fast unless this processor makes inputs for a model with `config` (a `LiamConfig`).
+
+        The same action and object vocabularies, language granularity, token length, image size and map
         channels. Loading a model with its processor calls it, as open_clip checks its special tokens.
         """
         expected = {
@@ -355,8 +361,9 @@ class LiamProcessor(ProcessorMixin):
             raise ValueError(f"the processor does not match the model: {detail}")
 
     def save_pretrained(self, save_directory: Any, push_to_hub: bool = False, **kwargs: Any) -> Any:
-        """Save tokenizer and settings; the tokenizer is saved without the truncation state of the last
-        call, so saving is deterministic.
+        """Save tokenizer and settings.
+
+        The tokenizer is saved without the truncation state of the last call, so saving is deterministic.
         """
         backend = getattr(self.tokenizer, "backend_tokenizer", None)
         if backend is not None:
@@ -461,8 +468,9 @@ class LiamProcessor(ProcessorMixin):
     def tokenize_instructions(
         self, instructions: Sequence[str | Sequence[str]], granularity: str | None = None
     ) -> dict[str, torch.Tensor]:
-        """A batch of instructions: `input_ids` (B, L, context_length) with all-zero padding rows, and
-        `text_attention_mask` (B, L).
+        """A batch of instructions.
+
+        `input_ids` (B, L, context_length) with all-zero padding rows, and `text_attention_mask` (B, L).
         """
         out = self._batch_text(instructions, self._granularity(granularity))
         return {k: torch.from_numpy(v) for k, v in out.items()}
@@ -515,7 +523,10 @@ class LiamProcessor(ProcessorMixin):
         return Image.fromarray(frame)
 
     def preprocess_images(self, frames: Sequence[Any], where: str = "frames") -> torch.Tensor:
-        """CLIP-preprocess frames (PIL or HxWx3 uint8): FloatTensor (N, 3, S, S), as open_clip's preprocess."""
+        """CLIP-preprocess frames (PIL or HxWx3 uint8).
+
+        FloatTensor (N, 3, S, S), as open_clip's preprocess.
+        """
         if isinstance(frames, Image.Image) or (
             isinstance(frames, (np.ndarray, torch.Tensor)) and frames.ndim != 4
         ):
@@ -546,8 +557,9 @@ class LiamProcessor(ProcessorMixin):
     # -- actions, objects, maps -------------------------------------------------------------------
 
     def encode_actions(self, actions: Sequence[str], where: str = "actions") -> list[int]:
-        """Action ids (docs/design.md 6.1) of ALFRED api or discrete names; unknown names raise
-        naming the step.
+        """Action ids (docs/design.md 6.1) of ALFRED api or discrete names.
+
+        Unknown names raise naming the step.
         """
         if isinstance(actions, str):
             raise TypeError(f"{where} must be a list of action names, got the string {actions!r}")
@@ -561,8 +573,9 @@ class LiamProcessor(ProcessorMixin):
         return ids
 
     def encode_objects(self, objects: Sequence[str | None], where: str = "objects") -> list[int]:
-        """Object ids (docs/design.md 6.2); None is NoObject and an ALFRED object id counts by its
-        class.
+        """Object ids (docs/design.md 6.2).
+
+        None is NoObject and an ALFRED object id counts by its class.
         """
         if isinstance(objects, str):
             raise TypeError(f"{where} must be a list of object classes, got the string {objects!r}")
@@ -576,8 +589,10 @@ class LiamProcessor(ProcessorMixin):
         return ids
 
     def decode_actions(self, ids: Sequence[Any] | np.ndarray | torch.Tensor) -> list[Any]:
-        """Action names of ids of any shape: (T,) -> [names], (B, T) -> [[names] per episode]; a scalar
-        gives one name. Pass ids, not logits (take `logits.argmax(-1)` first).
+        """Action names of ids of any shape.
+
+        (T,) -> [names], (B, T) -> [[names] per episode]; a scalar gives one name. Pass ids, not logits (take
+        `logits.argmax(-1)` first).
         """
         return _decode(ids, self.action_names, "action")
 

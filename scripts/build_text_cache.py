@@ -1,7 +1,8 @@
 """Time the text cache: every word (or sentence) of the given splits through a row's CLIP text tower, once.
 
-    python scripts/build_text_cache.py --data_source /path/to/alfred [--config configs/alfred_lang_actions.yaml]
-        [--splits train valid_seen valid_unseen] [--root DIR] [--out results/text_cache_build.json]
+    python scripts/build_text_cache.py --data_source /path/to/alfred [--config
+        configs/alfred_lang_actions.yaml] [--splits train valid_seen valid_unseen] [--root DIR] [--out
+        results/text_cache_build.json]
 
 The backbone is built exactly as `train` builds it for that config and seed (so the folder it fills is the
 one training and evaluation then read). `--root` defaults to a fresh temporary folder, so the figure is a

@@ -1,5 +1,7 @@
-"""LiamAgent and the model's own step-by-step API (start_episode / step): decisions on the key/value cache,
-single or batched over episodes, equal the full forward pass; the caller's train / eval mode is left alone.
+"""LiamAgent and the model's own step-by-step API (start_episode / step).
+
+Decisions on the key/value cache, single or batched over episodes, equal the full forward pass; the caller's
+train / eval mode is left alone.
 """
 
 from __future__ import annotations

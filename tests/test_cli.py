@@ -208,8 +208,10 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
-    """`liam demo` on a fresh folder: offline, <= 10 minutes, and the trained model beats every
-    action-history baseline (accuracy and macro-F1) on the synthetic validation splits.
+    """`liam demo` on a fresh folder.
+
+    Offline, <= 10 minutes, and the trained model beats every action-history baseline (accuracy and macro-F1)
+    on the synthetic validation splits.
     """
     import time
 

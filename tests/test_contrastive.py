@@ -1,5 +1,7 @@
-"""LiamForContrastivePretraining (docs/design.md 1.6, 1.7): the image-action loss against a hand computation, the
-temperature clamp, the stage-2 weights and accuracies, and initialising action prediction from it.
+"""LiamForContrastivePretraining (docs/design.md 1.6, 1.7).
+
+The image-action loss against a hand computation, the temperature clamp, the stage-2 weights and accuracies,
+and initialising action prediction from it.
 """
 
 from __future__ import annotations

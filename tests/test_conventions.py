@@ -1,5 +1,7 @@
-"""Hugging Face conventions a user relies on (issue 15): a single episode's frames, dtype, decoding
-batches of ids, output_attentions / output_hidden_states and attn_implementation.
+"""Hugging Face conventions a user relies on (issue 15).
+
+A single episode's frames, dtype, decoding batches of ids, output_attentions / output_hidden_states and
+attn_implementation.
 """
 
 from __future__ import annotations

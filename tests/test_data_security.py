@@ -1,5 +1,7 @@
-"""Tampered or broken data (issue 14, data items): every case is an error naming file and field, found
-before any work starts, or a skipped trial with its reason under ``skip_invalid``.
+"""Tampered or broken data (issue 14, data items).
+
+Every case is an error naming file and field, found before any work starts, or a skipped trial with its reason
+under ``skip_invalid``.
 
 Realistic inputs: a few real ALFRED trials (``original_samples``, the untouched format with ``images``)
 copied into ``tmp_path`` with small rendered frames, and shards built from them.
@@ -50,7 +52,8 @@ def _jpeg(seed: int) -> bytes:
 
 @pytest.fixture
 def raw(tmp_path: Path) -> Path:
-    """Two real valid_seen trials (original format, with ``images``) with 8x8 JPEG frames, and their layouts."""
+    """Two real valid_seen trials (original format, with ``images``) with 8x8 JPEG frames, and their layouts.
+    """
     root = tmp_path / "alfred"
     sources = sorted((REAL / "original_samples/json_2.1.0" / SPLIT).glob("*/*/traj_data.json"))[:2]
     (root / "layouts").mkdir(parents=True)

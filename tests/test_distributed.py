@@ -128,8 +128,9 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
 
 
 def test_global_batch_normalisation(synth, tmp_path):
-    """Losses are normalised over the global batch: 1 x 4 episodes == 2 x 2 with accumulation (no dropout),
-    though the episodes differ in length.
+    """Losses are normalised over the global batch.
+
+    1 x 4 episodes == 2 x 2 with accumulation (no dropout), though the episodes differ in length.
     """
     model = {"use_map": False, "dropout": 0.0, "attention_dropout": 0.0, "adapter_dropout": 0.0}
     a = train(tiny_train_config(synth, tmp_path / "a", batch_size=4, **{**COMMON, "model": model}))

@@ -1,6 +1,8 @@
-"""The synthetic world as a gymnasium environment: the expert's recorded actions replayed in it succeed with
-every goal condition met and reproduce the dataset's raw frames and maps exactly; failed actions are
-counted and change nothing; bad input is refused before anything changes.
+"""The synthetic world as a gymnasium environment.
+
+The expert's recorded actions replayed in it succeed with every goal condition met and reproduce the dataset's
+raw frames and maps exactly; failed actions are counted and change nothing; bad input is refused before
+anything changes.
 """
 
 from __future__ import annotations

@@ -218,8 +218,10 @@ def _replace_content(root: Path, split: str = "train") -> None:
 def test_retrain_after_editing_instructions_and_frames_never_reuses_old_features(
     tmp_path_factory, tmp_path: Path, granularity: str
 ) -> None:
-    """Issue 14 item 3: same row keys, new content, same output folder, use_feature_cache auto: the cache is
-    rebuilt (the losses are those of a run that computes the features of the new data on the fly).
+    """Issue 14 item 3: same row keys, new content, same output folder, use_feature_cache auto.
+
+    The cache is rebuilt (the losses are those of a run that computes the features of the new data on the
+    fly).
     """
     import shutil
 

@@ -1,4 +1,7 @@
-"""Semantic maps from metadata (docs/design.md 4.2): poses, channels, causality, object channels, precomputed maps."""
+"""Semantic maps from metadata (docs/design.md 4.2).
+
+Poses, channels, causality, object channels, precomputed maps.
+"""
 
 from __future__ import annotations
 

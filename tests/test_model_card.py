@@ -1,5 +1,7 @@
-"""The model card `liam train` writes: metadata a Hub user filters on, and a usage snippet that runs as
-written (from the saved folder, through remote code) for models with and without frames and maps.
+"""The model card `liam train` writes.
+
+Metadata a Hub user filters on, and a usage snippet that runs as written (from the saved folder, through
+remote code) for models with and without frames and maps.
 """
 
 from __future__ import annotations

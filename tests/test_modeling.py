@@ -1,5 +1,7 @@
-"""LiamConfig and LiamForActionPrediction (docs/design.md 1.1-1.5, 3): causality of the attention, the key/value
-cache, save/load, the precomputed-feature path, losses, backbones, open_clip checkpoints and input errors.
+"""LiamConfig and LiamForActionPrediction (docs/design.md 1.1-1.5, 3).
+
+Causality of the attention, the key/value cache, save/load, the precomputed-feature path, losses, backbones,
+open_clip checkpoints and input errors.
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""Parquet build + streaming (docs/design.md 4.3): round trip, node split, DataLoader workers, atomic builds."""
+"""Parquet build + streaming (docs/design.md 4.3).
+
+Round trip, node split, DataLoader workers, atomic builds.
+"""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""Repository rules that are checked, not trusted: shipped files cite the package's own docs/design.md
-(never a document the repository does not contain), every cited section exists, and no function outside
-tests grows past 80 lines.
+"""Repository rules that are checked, not trusted.
+
+Shipped files cite the package's own docs/design.md (never a document the repository does not contain), every
+cited section exists, and no function outside tests grows past 80 lines.
 """
 
 from __future__ import annotations

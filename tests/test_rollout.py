@@ -36,6 +36,7 @@ from liam_hf.evaluation.rollout import (
 
 class LineEnv:
     """Goal conditions = the expert's interactions, to be done in order; any other interaction fails.
+
     Navigation always succeeds. Terminated at <<stop>>, truncated after 10 failures or `max_steps` steps
     (SyntheticAlfredEnv's info keys and limits).
     """

@@ -1,5 +1,7 @@
-"""Synthetic mini-ALFRED (docs/design.md 4.5): exact ALFRED layout, determinism, unseen floor plans, valid
-expert actions, frames that show the named object, and loading through the real reader.
+"""Synthetic mini-ALFRED (docs/design.md 4.5).
+
+Exact ALFRED layout, determinism, unseen floor plans, valid expert actions, frames that show the named object,
+and loading through the real reader.
 """
 
 from __future__ import annotations

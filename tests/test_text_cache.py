@@ -1,5 +1,7 @@
-"""Text features keyed by the token row: equal to the text tower, shared by runs, never stale, and training
-with them equals training without them on real ALFRED annotations.
+"""Text features keyed by the token row.
+
+Equal to the text tower, shared by runs, never stale, and training with them equals training without them on
+real ALFRED annotations.
 """
 
 from __future__ import annotations

@@ -114,7 +114,8 @@ def _state(step: int) -> dict:
 
 
 def _writer(payload: str):
-    """Writes every file of a one-process checkpoint (but the state and config, written by write_checkpoint)."""
+    """Writes every file of a one-process checkpoint (but the state and config, written by write_checkpoint).
+    """
 
     def save(d):
         for name in checkpoint_files(1, scaler=False) - {"trainer_state.json", "run_config.json"}:
@@ -257,8 +258,10 @@ def test_resume_continues_exactly(synth, tmp_path):
 
 
 def test_three_stages_chain_loss_falls_and_matching_beats_zero_shot(synth, tmp_path):
-    """image-action -> triple -> train: the loss falls in each stage, pre-training raises Table 1's
-    matching accuracies above the untrained (zero-shot) model's, and from_pretrained(output) works.
+    """image-action -> triple -> train.
+
+    The loss falls in each stage, pre-training raises Table 1's matching accuracies above the untrained
+    (zero-shot) model's, and from_pretrained(output) works.
     """
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction, LiamForContrastivePretraining
 

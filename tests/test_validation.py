@@ -1,5 +1,7 @@
-"""Validation during training (eval_steps): metrics logged per step, each loss term logged, the best model
-kept in <output_dir>/best with its metrics, and the best model really scores what was recorded.
+"""Validation during training (eval_steps).
+
+Metrics logged per step, each loss term logged, the best model kept in <output_dir>/best with its metrics, and
+the best model really scores what was recorded.
 """
 
 from __future__ import annotations

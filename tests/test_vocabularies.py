@@ -1,5 +1,7 @@
-"""The vocabularies live in the config (saved in config.json) and the processor; counts and special ids
-come from the names, and a config, processor or checkpoint that disagrees fails at load, naming what.
+"""The vocabularies live in the config (saved in config.json) and the processor.
+
+Counts and special ids come from the names, and a config, processor or checkpoint that disagrees fails at
+load, naming what.
 """
 
 from __future__ import annotations

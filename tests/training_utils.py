@@ -1,5 +1,6 @@
-"""Shared pieces of the training / evaluation / CLI / distributed tests: a tiny model config and one
-synthetic mini-ALFRED per test session.
+"""Shared pieces of the training / evaluation / CLI / distributed tests.
+
+A tiny model config and one synthetic mini-ALFRED per test session.
 """
 
 from __future__ import annotations

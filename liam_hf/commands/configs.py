@@ -67,7 +67,8 @@ class DemoConfig:
     progress_bar: bool = _help("show progress bars", default=True)
 
     def validate(self) -> None:
-        """Ranges of every field (0 trajectories or steps, a negative seed, ... are errors naming the field)."""
+        """Ranges of every field (0 trajectories or steps, a negative seed, ... are errors naming the field).
+        """
         check_ranges(self, DEMO_RANGES)
 
 

@@ -1,4 +1,7 @@
-"""ALFRED data for LIAM (docs/design.md 4): reader, semantic maps, Parquet shards / streaming, feature cache, synthetic data."""
+"""ALFRED data for LIAM (docs/design.md 4).
+
+Reader, semantic maps, Parquet shards / streaming, feature cache, synthetic data.
+"""
 
 from liam_hf.data.alfred import FEATURES, AlfredFormatError, SkipReport, list_trials, load_alfred
 from liam_hf.data.feature_cache import (

@@ -1,9 +1,9 @@
 """ALFRED reader: raw ``json_2.1.0`` folders, Parquet shards or a Hub repo -> ``datasets`` rows (docs/design.md 4.1, 6).
 
-One row per language annotation. Rows are self-contained for the semantic maps of docs/design.md 4.2: they carry
-the start pose, the object positions (pickupable objects from ``scene.object_poses`` and the openable
-receptacles of the layout) and the reachable floor positions of the layout, nothing else from the plan
-than the expert actions (and the objects they act on, the training targets).
+One row per language annotation. Rows are self-contained for the semantic maps of docs/design.md 4.2: they
+carry the start pose, the object positions (pickupable objects from ``scene.object_poses`` and the openable
+receptacles of the layout) and the reachable floor positions of the layout, nothing else from the plan than
+the expert actions (and the objects they act on, the training targets).
 
 Raw trials are read with generators (``Dataset.from_generator`` / ``IterableDataset.from_generator``)
 so memory stays flat whatever the split size.
@@ -139,7 +139,8 @@ def list_trials(json_root: str | os.PathLike, split: str) -> list[Path]:
 
 
 def resolve_raw_root(source: str | os.PathLike) -> Path | None:
-    """The ``json_2.1.0`` folder for ``source`` (that folder itself or its parent), or None if not raw ALFRED."""
+    """The ``json_2.1.0`` folder for ``source`` (that folder itself or its parent), or None if not raw ALFRED.
+    """
     path = Path(source)
     if (path / "json_2.1.0").is_dir():
         return path / "json_2.1.0"
@@ -150,7 +151,10 @@ def resolve_raw_root(source: str | os.PathLike) -> Path | None:
 
 
 def default_layouts_dir(json_root: Path) -> Path:
-    """``layouts`` beside the ``json_2.1.0`` folder (docs/design.md 4.1); also one level up (``original_samples/``)."""
+    """``layouts`` beside the ``json_2.1.0`` folder (docs/design.md 4.1).
+
+    Also one level up (``original_samples/``).
+    """
     for candidate in (json_root.parent / "layouts", json_root.parent.parent / "layouts"):
         if candidate.is_dir():
             return candidate
@@ -161,7 +165,8 @@ def default_layouts_dir(json_root: Path) -> Path:
 
 
 class LayoutStore:
-    """Loads and caches ``FloorPlanN-layout.npy`` (reachable positions) and ``-openable.json`` per floor plan."""
+    """Loads and caches ``FloorPlanN-layout.npy`` (reachable positions) and ``-openable.json`` per floor plan.
+    """
 
     def __init__(self, layouts_dir: str | os.PathLike) -> None:
         self.dir = Path(layouts_dir)
@@ -320,7 +325,10 @@ def _discrete_action(low: Mapping, file: str, where: str) -> str:
 
 
 def step_object(low: Mapping, action: str, file: str, where: str) -> str | None:
-    """Object class of a low action (docs/design.md 6.2): receptacleObjectId, else objectId, class before '|'."""
+    """Object class of a low action (docs/design.md 6.2).
+
+    receptacleObjectId, else objectId, class before '|'.
+    """
     if action not in INTERACTION_ACTIONS:
         return None
     api = _get(low, "api_action", file, where, Mapping)
@@ -572,9 +580,10 @@ def iter_raw_rows(
 
 
 def _stamp(trials: Sequence[Path], layouts_dir: Path) -> str:
-    """What the rows depend on, so the datasets cache is redone when it changes: each trial file's path,
-    size and mtime (and its ``raw_images/`` folder's, whose entries are the frames), and the content of the
-    layout files (small: a few MiB for all floor plans).
+    """What the rows depend on, so the datasets cache is redone when it changes.
+
+    Each trial file's path, size and mtime (and its ``raw_images/`` folder's, whose entries are the frames),
+    and the content of the layout files (small: a few MiB for all floor plans).
     """
     h = hashlib.sha256()
     for trial in trials:
@@ -706,9 +715,10 @@ def _load_hub(
     report_path: str | None,
     cache_dir: str | None,
 ) -> datasets.Dataset | datasets.IterableDataset:
-    """A Hub dataset repo written by build_alfred.py. Map-style: its shards are downloaded (or found in the
-    local Hub cache, offline) and read as a folder, with every check; streaming reads from the Hub after
-    checking the shard set by the repo's file names.
+    """A Hub dataset repo written by build_alfred.py.
+
+    Map-style: its shards are downloaded (or found in the local Hub cache, offline) and read as a folder, with
+    every check; streaming reads from the Hub after checking the shard set by the repo's file names.
     """
     import huggingface_hub
 

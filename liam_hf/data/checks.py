@@ -32,8 +32,10 @@ HIGH_IDX_LIMIT = 2**31 - 1
 
 
 class AlfredFormatError(DataError):
-    """A trial file (or shard, or row) that does not follow the ALFRED format; names the file, the field and
-    what was expected. A ``DataError`` (so a ``ValueError``): the ``liam`` commands report it in one line.
+    """A trial file (or shard, or row) that does not follow the ALFRED format.
+
+    Names the file, the field and what was expected. A ``DataError`` (so a ``ValueError``): the ``liam``
+    commands report it in one line.
     """
 
     def __init__(self, file: str | os.PathLike, field: str, problem: str) -> None:

@@ -1,4 +1,6 @@
-"""Frozen-CLIP feature cache (docs/design.md 4.4): text and frame embeddings of a dataset, keyed by the backbone.
+"""Frozen-CLIP feature cache (docs/design.md 4.4).
+
+Text and frame embeddings of a dataset, keyed by the backbone.
 
 ``build_feature_cache`` runs any ``encoder`` that has ``get_text_features(input_ids (N, 77)) -> (N, D)``,
 ``get_image_features(pixel_values (N, 3, S, S)) -> (N, D)`` and ``clip_fingerprint(processor) -> str`` (a
@@ -103,7 +105,10 @@ def _to_numpy(x: Any) -> np.ndarray:
 
 
 def _decode_frame(frame: Any) -> Any:
-    """Undecoded ``datasets.Image`` values ({"bytes", "path"}) or paths -> RGB PIL images; others unchanged."""
+    """Undecoded ``datasets.Image`` values ({"bytes", "path"}) or paths -> RGB PIL images.
+
+    Others unchanged.
+    """
     if isinstance(frame, (Mapping, str, os.PathLike)):
         import io
 
@@ -322,7 +327,10 @@ def load_feature_cache(
 
 
 class FeatureLookup:
-    """Cached features of a row, found by (split, trial, annotation_index): numpy (m, D) text, (T, D) images."""
+    """Cached features of a row, found by (split, trial, annotation_index).
+
+    Numpy (m, D) text, (T, D) images.
+    """
 
     def __init__(self, cache: datasets.Dataset) -> None:
         self.cache = cache.with_format("numpy", columns=["text_embeds", "image_embeds"])
@@ -335,8 +343,9 @@ class FeatureLookup:
         return (row.get("split") or "", row.get("trial") or row["task_id"], int(row["annotation_index"]))
 
     def uncovered(self, rows: Iterable[Mapping[str, Any]]) -> list[tuple[str, str, int]]:
-        """Keys of the rows this cache cannot serve: absent, or cached from other content (instruction or
-        frames changed since the cache was built).
+        """Keys of the rows this cache cannot serve.
+
+        Absent, or cached from other content (instruction or frames changed since the cache was built).
         """
         out = []
         for row in rows:
@@ -370,8 +379,10 @@ class FeatureLookup:
         images: bool = True,
         text: bool = True,
     ) -> dict[str, Any]:
-        """Model inputs for a batch from the cache: ``text_embeds`` (B, m, D) + ``text_attention_mask`` (B, m),
-        and ``image_embeds`` (B, T, D) cut to ``lengths`` (default: each row's cached frames), zero-padded.
+        """Model inputs for a batch from the cache.
+
+        ``text_embeds`` (B, m, D) + ``text_attention_mask`` (B, m), and ``image_embeds`` (B, T, D) cut to
+        ``lengths`` (default: each row's cached frames), zero-padded.
         """
         import torch
 

@@ -115,7 +115,10 @@ def _ray_template(heading_deg: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def floor_range(horizon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Visible floor distances [near, far] for camera pitches (degrees, > 0 down): docs/design.md 4.2's formula."""
+    """Visible floor distances [near, far] for camera pitches (degrees, > 0 down).
+
+    docs/design.md 4.2's formula.
+    """
     horizon = np.asarray(horizon, dtype=np.float64)
     lower = np.deg2rad(horizon + VFOV / 2)  # the bottom edge of the view, below the horizon
     upper = np.deg2rad(horizon - VFOV / 2)  # the top edge
@@ -288,8 +291,9 @@ def semantic_maps(
 
 
 def check_geometry(example: Mapping[str, Any]) -> None:
-    """Refuse a row whose start pose or positions are not finite and in range (``liam_hf.data.checks``):
-    they would give all-zero maps, or crash on a NaN rotation, far from the row that caused it.
+    """Refuse a row whose start pose or positions are not finite and in range (``liam_hf.data.checks``).
+
+    They would give all-zero maps, or crash on a NaN rotation, far from the row that caused it.
     """
     where = f"row {example.get('trial', '?')!r} (annotation {example.get('annotation_index', '?')})"
     start = example["start_pose"]

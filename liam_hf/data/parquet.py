@@ -174,7 +174,10 @@ def write_shards(
 
 
 def _relative(file: Any, root: Path) -> Any:
-    """`file` relative to `root` where it lies inside it: the build report is published, local paths are not."""
+    """`file` relative to `root` where it lies inside it.
+
+    The build report is published, local paths are not.
+    """
     try:
         return Path(file).resolve().relative_to(root.resolve()).as_posix()
     except (TypeError, ValueError):
@@ -343,7 +346,8 @@ def push_folder_to_hub(
 
 
 def split_by_node(dataset: datasets.IterableDataset, rank: int, world_size: int) -> datasets.IterableDataset:
-    """``split_dataset_by_node`` that insists on whole shards per node (every row exactly once, no skipping)."""
+    """``split_dataset_by_node`` that insists on whole shards per node (every row exactly once, no skipping).
+    """
     from datasets.distributed import split_dataset_by_node
 
     shards = getattr(dataset, "num_shards", None) or getattr(dataset, "n_shards", 1)

@@ -1,7 +1,8 @@
-"""Checks of a split's Parquet shards before any row is read: the set is complete and alone (names
-``<split>-IIIII-of-NNNNN.parquet``), every file is readable Parquet with the declared columns, and every
-row's values follow the rules of ``liam_hf.data.checks``, and every frame is an image (once per shard
-version).
+"""Checks of a split's Parquet shards before any row is read.
+
+The set is complete and alone (names ``<split>-IIIII-of-NNNNN.parquet``), every file is readable Parquet with
+the declared columns, and every row's values follow the rules of ``liam_hf.data.checks``, and every frame is
+an image (once per shard version).
 
 Row checks run as vectorised pyarrow / numpy passes over the small columns (not over the frames' bytes),
 row group by row group, so memory stays bounded whatever the split size.
@@ -89,7 +90,10 @@ def check_shard_set(files: Sequence[str], split: str) -> None:
 
 
 def check_shard_file(path: str | os.PathLike, schema: pa.Schema) -> int:
-    """Raise unless ``path`` is a readable Parquet file with exactly ``schema``'s columns; returns its rows."""
+    """Raise unless ``path`` is a readable Parquet file with exactly ``schema``'s columns.
+
+    Returns its rows.
+    """
     if os.path.getsize(path) == 0:
         raise AlfredFormatError(
             path, "<parquet>", "empty file (0 bytes); rebuild or download the shard again"

@@ -1,6 +1,7 @@
 """Text features keyed by the token row: the feature of each distinct text unit, encoded once per backbone.
 
-At "word" and "sentence" granularity every unit (a word, a sentence) is encoded on its own, so its feature is a
+At "word" and "sentence" granularity every unit (a word, a sentence) is encoded on its own, so its feature is
+a
 function of its token row and the backbone only. ALFRED's 1.9 M word tokens are about 4,100 distinct words:
 ``TextFeatureStore`` keeps one feature per distinct row, in a folder per backbone fingerprint
 (``<root>/<fingerprint>``), so an entry can never go stale (its key is the token row itself, the folder is the
@@ -242,7 +243,8 @@ def distinct_units(rows: Iterable[Mapping[str, Any]], processor: Any, granularit
 
 
 def padded_text(items: Sequence[np.ndarray], dim: int) -> dict[str, Any]:
-    """Per-row (m_i, D) features -> ``text_embeds`` (B, m, D) zero-padded and ``text_attention_mask`` (B, m)."""
+    """Per-row (m_i, D) features -> ``text_embeds`` (B, m, D) zero-padded and ``text_attention_mask`` (B, m).
+    """
     import torch
 
     m = max((len(it) for it in items), default=0)

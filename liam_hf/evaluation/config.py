@@ -1,5 +1,6 @@
-"""`EvalConfig`, `PredictConfig` and `RolloutConfig`: the settings of `liam evaluate`, `liam predict` and
-`liam rollout`.
+"""`EvalConfig`, `PredictConfig` and `RolloutConfig`.
+
+The settings of `liam evaluate`, `liam predict` and `liam rollout`.
 """
 
 # ruff: noqa: RUF009  (`config_field` is dataclasses.field with a help text; ruff cannot see that)

@@ -50,10 +50,11 @@ def teacher_forced_predictions(
     records: list[dict[str, Any]] | None = None,
     features: Any = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(y_true, y_pred) over every real step of every row; predictions are the argmax over the 13 real
-    actions with the true previous actions fed in. With `records`, one per-step record per row is appended
-    to it (`liam_hf.evaluation.predictions`). `features`: a lookup serving cached text features
-    (`text_features_for`), else the text tower runs.
+    """(y_true, y_pred) over every real step of every row.
+
+    Predictions are the argmax over the 13 real actions with the true previous actions fed in. With `records`,
+    one per-step record per row is appended to it (`liam_hf.evaluation.predictions`). `features`: a lookup
+    serving cached text features (`text_features_for`), else the text tower runs.
     """
     model.eval()
     device = next(model.parameters()).device
@@ -142,8 +143,10 @@ def matching_accuracies(
     seed: int = 0,
     mixed_precision: str = "auto",
 ) -> dict[str, float]:
-    """Table 1: I2A among the unique actions of batches of `pairs_per_batch` pairs; T2I (triple-stage models)
-    in batches of `episodes_per_batch` episodes capped at `max_frames` frames. Fractions in [0, 1].
+    """Table 1: I2A among the unique actions of batches of `pairs_per_batch` pairs.
+
+    T2I (triple-stage models) in batches of `episodes_per_batch` episodes capped at `max_frames` frames.
+    Fractions in [0, 1].
     """
     model.eval()
     device = next(model.parameters()).device
@@ -328,8 +331,10 @@ def _predict_rows(
 
 
 def predict(cfg: PredictConfig) -> dict[str, list[str]]:
-    """Roll LiamAgent out on each episode (its own actions fed back); writes {task_id: [actions]} as JSON,
-    and with `leaderboard_output` ALFRED's leaderboard JSON of tests_seen and tests_unseen.
+    """Roll LiamAgent out on each episode (its own actions fed back).
+
+    Writes {task_id: [actions]} as JSON, and with `leaderboard_output` ALFRED's leaderboard JSON of tests_seen
+    and tests_unseen.
 
     There is no simulator here: the frame of step t is the episode's recorded frame t where one exists (the
     last one after that), and the semantic map of step t is dead-reckoned from the predicted actions.

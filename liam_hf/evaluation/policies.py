@@ -125,9 +125,10 @@ class ExpertPolicy(BatchPolicy):
 
 
 class RandomPolicy(BatchPolicy):
-    """Uniform over the 13 real actions (`<<stop>>` included); a uniform object class (NoObject excluded)
-    for interactions. Each episode has its own generator seeded by (seed, trial id), so results do not
-    depend on the batching.
+    """Uniform over the 13 real actions (`<<stop>>` included).
+
+    A uniform object class (NoObject excluded) for interactions. Each episode has its own generator seeded by
+    (seed, trial id), so results do not depend on the batching.
     """
 
     name = "random"

@@ -1,8 +1,8 @@
 """results.json and the Markdown results table (model beside its action-history baselines).
 
 results.json: {split: {"accuracy", "macro_f1", "per_class", "num_steps", "baselines": {name: {"accuracy",
-"macro_f1"}}, optionally "matching": {"i2a_accuracy", "t2i_accuracy", ...}}}. Numbers are fractions;
-the table shows percentages. Macro-F1 is over the real classes that occur (docs/design.md 5.3), said in the table.
+"macro_f1"}}, optionally "matching": {"i2a_accuracy", "t2i_accuracy", ...}}}. Numbers are fractions; the table
+shows percentages. Macro-F1 is over the real classes that occur (docs/design.md 5.3), said in the table.
 """
 
 from __future__ import annotations

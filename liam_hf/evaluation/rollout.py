@@ -242,8 +242,9 @@ def _pct(x: float) -> str:
 
 
 def rollout_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
-    """Markdown tables (in %): per split, SR / GC / PLW SR / PLW GC and mean path length of every policy,
-    then SR / GC per task type.
+    """Markdown tables (in %).
+
+    Per split, SR / GC / PLW SR / PLW GC and mean path length of every policy, then SR / GC per task type.
     """
     lines: list[str] = []
     for split, by_policy in results.items():
@@ -374,8 +375,10 @@ def _policies(cfg: RolloutConfig, model: Any, processor: Any) -> list[BatchPolic
 
 
 def rollout(cfg: RolloutConfig) -> dict[str, Any]:
-    """Run `liam rollout`: every policy on every split; writes rollouts.json and rollouts.md into
-    cfg.output_dir and returns {split: {policy: {"metrics", "episodes"}}}.
+    """Run `liam rollout`.
+
+    Every policy on every split; writes rollouts.json and rollouts.md into cfg.output_dir and returns {split:
+    {policy: {"metrics", "episodes"}}}.
     """
     from liam_hf.loading import CheckpointError, load_model
 

@@ -1,6 +1,7 @@
-"""The synthetic mini-ALFRED world: procedural rooms, an expert planner and rendered frames,
-written in the exact ALFRED ``json_2.1.0`` layout so the real reader and map code run on it, and the same
-world as a ``gymnasium`` environment.
+"""The synthetic mini-ALFRED world.
+
+Procedural rooms, an expert planner and rendered frames, written in the exact ALFRED ``json_2.1.0`` layout so
+the real reader and map code run on it, and the same world as a ``gymnasium`` environment.
 
 What carries the learnable signal:
 

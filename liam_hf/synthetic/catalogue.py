@@ -1,5 +1,7 @@
-"""The synthetic world's catalogue: grid and camera conventions, floor-plan numbering, task types, furniture,
-object pools and sizes, what can be heated / cooled / cleaned / sliced, and the class colours.
+"""The synthetic world's catalogue.
+
+Grid and camera conventions, floor-plan numbering, task types, furniture, object pools and sizes, what can be
+heated / cooled / cleaned / sliced, and the class colours.
 
 Every table here is used by both the dataset generator and the environment, so the two agree.
 """

@@ -63,20 +63,21 @@ class SyntheticAlfredEnv(gym.Env):
 
     Action: a dict ``{"action": a, "object": o}``. ``a`` is one of the 12 ALFRED low actions or
     ``<<stop>>``, as a name (discrete ``MoveAhead_25`` or API ``MoveAhead``) or an id of the model's
-    vocabulary (``ACTIONS``, 0-12). ``o`` names the object class of an interaction (ids 5-11): a name or
-    id of the 82-class vocabulary (``OBJECTS``); ``None`` / ``NoObject`` / 0 means none. The class is
-    resolved to the nearest visible instance in reach in front of the agent (``liam_hf.synthetic.interact``);
-    ``o`` is ignored for other actions. ``action_space`` is ``Dict(action=Discrete(13), object=Discrete(82))``.
+    vocabulary (``ACTIONS``, 0-12). ``o`` names the object class of an interaction (ids 5-11): a name or id of
+    the 82-class vocabulary (``OBJECTS``); ``None`` / ``NoObject`` / 0 means none. The class is resolved to
+    the nearest visible instance in reach in front of the agent (``liam_hf.synthetic.interact``); ``o`` is
+    ignored for other actions. ``action_space`` is ``Dict(action=Discrete(13), object=Discrete(82))``.
 
     ``step`` returns ``(observation, reward, terminated, truncated, info)``: terminated at ``<<stop>>``;
     truncated after ``max_failures`` (10) failed actions or ``max_steps`` (1,000) actions, ALFRED's limits;
-    reward 1.0 on the step that ends a successful episode, else 0.0. A failed action (blocked move, no such object in reach, a closed receptacle, ...)
+    reward 1.0 on the step that ends a successful episode, else 0.0. A failed action (blocked move, no such
+    object in reach, a closed receptacle, ...)
     changes nothing and is counted. ``info``: ``action`` (discrete name), ``object`` (class or None),
-    ``object_id`` (the instance acted on, ALFRED's objectId; None when none resolved), ``action_success`` (bool), ``error`` (why it
-    failed, else None), ``failures``, ``steps`` (calls to ``step``), ``path_length`` (actions taken, stop
-    excluded), ``expert_length`` (the trial's expert actions), ``goal_conditions_met``,
-    ``goal_conditions_total``, ``success`` (all conditions met now; the episode's success is its value
-    at the last step), ``task_type``, ``task_id``.
+    ``object_id`` (the instance acted on, ALFRED's objectId; None when none resolved), ``action_success``
+    (bool), ``error`` (why it failed, else None), ``failures``, ``steps`` (calls to ``step``), ``path_length``
+    (actions taken, stop excluded), ``expert_length`` (the trial's expert actions), ``goal_conditions_met``,
+    ``goal_conditions_total``, ``success`` (all conditions met now; the episode's success is its value at the
+    last step), ``task_type``, ``task_id``.
 
     Bad input (an unknown action, an object class outside the vocabulary, a step before ``reset`` or after
     the episode ended) raises ``ValueError`` / ``RuntimeError`` naming it, before anything changes.

@@ -1,6 +1,8 @@
-"""The expert's recorder: runs planned actions in a ``World`` and records what ALFRED's ``traj_data.json``
-holds (low actions with their discrete names, bounding boxes and API arguments, the subgoals of
-``high_pddl``) and the frame before each action (plus one after the last).
+"""The expert's recorder.
+
+Runs planned actions in a ``World`` and records what ALFRED's ``traj_data.json`` holds (low actions with their
+discrete names, bounding boxes and API arguments, the subgoals of ``high_pddl``) and the frame before each
+action (plus one after the last).
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
-"""Floor plans of the synthetic world: a box-shaped room on the 0.25 m grid, furniture (receptacles) along
-the walls or free-standing, the reachable grid points, the object classes of the room, an optional desk lamp
-and the wall / floor colours.
+"""Floor plans of the synthetic world.
+
+A box-shaped room on the 0.25 m grid, furniture (receptacles) along the walls or free-standing, the reachable
+grid points, the object classes of the room, an optional desk lamp and the wall / floor colours.
 
 A floor plan is static: what moves during an episode (objects, the agent, open / on states) lives in
 ``liam_hf.synthetic.world.World``. ``floor_plan_to_json`` / ``floor_plan_from_json`` write and read it
@@ -254,7 +255,10 @@ def make_floor_plan(rng: np.random.Generator, room: str, number: int) -> FloorPl
 
 
 def floor_plan_to_json(fp: FloorPlan) -> dict[str, Any]:
-    """Everything a floor plan holds (not its cache), JSON-ready; ``floor_plan_from_json`` inverts it exactly."""
+    """Everything a floor plan holds (not its cache), JSON-ready.
+
+    ``floor_plan_from_json`` inverts it exactly.
+    """
     d = asdict(fp)
     d.pop("cache")
     d["reachable"] = sorted(list(p) for p in fp.reachable)

@@ -1,6 +1,7 @@
-"""Interactions named by an object class, as a policy predicts them: the class resolves to the nearest visible
-instance in front of the agent (ALFRED resolves a predicted mask to the object under it), and the action is
-applied to that instance by the world's rules.
+"""Interactions named by an object class, as a policy predicts them.
+
+The class resolves to the nearest visible instance in front of the agent (ALFRED resolves a predicted mask to
+the object under it), and the action is applied to that instance by the world's rules.
 
 An instance is visible when it is drawn in the current frame (some box of it projects into the 300 x 300
 view; things inside closed receptacles and the held thing are not drawn) and within ``REACH`` metres of the

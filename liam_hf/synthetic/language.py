@@ -1,5 +1,7 @@
-"""The synthetic world's language: names of the classes, goal and step templates, and the annotations of a
-trial (several per trial, each a goal and one sentence per subgoal, like ALFRED's turk annotations).
+"""The synthetic world's language.
+
+Names of the classes, goal and step templates, and the annotations of a trial (several per trial, each a goal
+and one sentence per subgoal, like ALFRED's turk annotations).
 """
 
 from __future__ import annotations

@@ -245,8 +245,10 @@ def render_frame(
     overlay: list[tuple[tuple[int, int, int, int], Color]] = (),
     background: Color = (205, 205, 212),
 ) -> Image.Image:
-    """Render one frame: floor (corners, quads of corner indices), walls (never overlap from inside a convex room), groups far to near,
-    then 2D overlay rectangles (the held object).
+    """Render one frame.
+
+    Floor (corners, quads of corner indices), walls (never overlap from inside a convex room), groups far to
+    near, then 2D overlay rectangles (the held object).
     """
     painter = Painter(camera, background)
     painter.tiles(*floor_tiles)

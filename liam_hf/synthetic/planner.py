@@ -1,5 +1,7 @@
-"""The expert's planner: targets (a receptacle or an object on one), the poses from which a target can be
-used, shortest navigation on the grid that keeps the target in view, and the camera horizon that centres it.
+"""The expert's planner.
+
+Targets (a receptacle or an object on one), the poses from which a target can be used, shortest navigation on
+the grid that keeps the target in view, and the camera horizon that centres it.
 
 Poses are grid states (i, j, r): grid point (i, j) and rotation r in quarter turns (0 faces +z, 1 faces +x).
 """
@@ -191,8 +193,10 @@ def best_horizon(fp: FloorPlan, state: tuple[int, int, int], aim: tuple[float, f
 
 
 def turn_word(actions: list[str], fp: FloorPlan, start: tuple[int, int, int], target: Target) -> str:
-    """How the navigation step starts, for its instruction: the turns before the first step ahead
-    ("left", "right", "behind" for two turns), "ahead" when it walks off straight away.
+    """How the navigation step starts, for its instruction.
+
+    The turns before the first step ahead ("left", "right", "behind" for two turns), "ahead" when it walks off
+    straight away.
     """
     lead = []
     for a in actions:

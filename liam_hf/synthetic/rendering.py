@@ -1,7 +1,9 @@
-"""Rendering the synthetic world: the boxes that draw each receptacle and thing in its current state, the
-held object's overlay, and the egocentric frame (300 x 300 RGB) of a ``World``, painted by
-``liam_hf.synthetic.painter``. The dataset's raw frames are ``render_png`` of the expert's world before each
-action, so an environment that renders the same world gets the same pixels.
+"""Rendering the synthetic world.
+
+The boxes that draw each receptacle and thing in its current state, the held object's overlay, and the
+egocentric frame (300 x 300 RGB) of a ``World``, painted by ``liam_hf.synthetic.painter``. The dataset's raw
+frames are ``render_png`` of the expert's world before each action, so an environment that renders the same
+world gets the same pixels.
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ def _static_geometry(fp: FloorPlan) -> tuple[tuple, list]:
 
 
 def thing_boxes(world: World, t: Thing) -> list[Box]:
-    """The boxes that draw a thing (a desk lamp: stand and shade, lit when on; a sliced object: its slices)."""
+    """The boxes that draw a thing (a desk lamp: stand and shade, lit when on; a sliced object: its slices).
+    """
     w, h, d = t.size()
     if t.rot % 180 == 90:
         w, d = d, w

@@ -1,6 +1,8 @@
-"""ALFRED's task types in the synthetic world: how a trial is set up, the expert's solution (one function per
-task type) and the goal conditions that say whether an episode solved it (as ALFRED's ``goal_conditions_met``:
-conditions met out of a total; success when all are met).
+"""ALFRED's task types in the synthetic world.
+
+How a trial is set up, the expert's solution (one function per task type) and the goal conditions that say
+whether an episode solved it (as ALFRED's ``goal_conditions_met``: conditions met out of a total; success when
+all are met).
 
 Conditions per task type (``pddl`` is the trial's ``pddl_params``; "the object" is any object of
 ``object_target``, a slice of it when ``object_sliced``; "the receptacle" any of class ``parent_target``):
@@ -154,7 +156,8 @@ def _setup(fp: FloorPlan, rng: np.random.Generator, task_type: str) -> Setup:
 
 @dataclass
 class Expert:
-    """The subgoals the expert chains (goto, pick up, put), recorded in an episode with their language;
+    """The subgoals the expert chains (goto, pick up, put), recorded in an episode with their language.
+
     ``rng`` draws the expert's choices.
     """
 
@@ -271,7 +274,8 @@ def _pick_two_obj_and_place(x: Expert, s: Setup) -> tuple[str, str]:
 
 
 def _look_at_obj_in_light(x: Expert, s: Setup) -> tuple[str, str]:
-    """Take the object to a floor lamp (or the desk lamp, half the time when there are both) and switch it on."""
+    """Take the object to a floor lamp (or the desk lamp, half the time when there are both) and switch it on.
+    """
     x.fetch(s)
     ep, fp = x.ep, x.fp
     lamp_rec = next((r for r in fp.receptacles if r.kind == "lamp"), None)
@@ -294,7 +298,8 @@ def _look_at_obj_in_light(x: Expert, s: Setup) -> tuple[str, str]:
 
 
 def _appliance(x: Expert, s: Setup, cls: str, kind: str) -> None:
-    """Heat (microwave: put in, close, run, open, take out, close) or cool (fridge: the same without running)."""
+    """Heat (microwave: put in, close, run, open, take out, close) or cool (fridge: the same without running).
+    """
     ep = x.ep
     app = {r.cls: r for r in x.fp.receptacles}[cls]
     x.goto_rec(app)

@@ -225,8 +225,10 @@ class World:
         self.held = None
 
     def place_spot(self, rec: Receptacle) -> tuple[float, float, float]:
-        """Where a put lands: on the receptacle, straight in front of the agent, clear of other things,
-        jittered by up to 2 cm (two draws of the world's rng).
+        """Where a put lands.
+
+        On the receptacle, straight in front of the agent, clear of other things, jittered by up to 2 cm (two
+        draws of the world's rng).
         """
         x, z = self.position
         sx0, sx1, sz0, sz1, sy = rec.surface

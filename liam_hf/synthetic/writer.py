@@ -1,6 +1,7 @@
-"""Writing the synthetic mini-ALFRED: floor plans, trials per split, ``traj_data.json`` in ALFRED's
-``json_2.1.0`` layout with raw frames, and the per-floor-plan layout files; plus ``tree_digest`` for
-determinism checks.
+"""Writing the synthetic mini-ALFRED.
+
+Floor plans, trials per split, ``traj_data.json`` in ALFRED's ``json_2.1.0`` layout with raw frames, and the
+per-floor-plan layout files; plus ``tree_digest`` for determinism checks.
 """
 
 from __future__ import annotations
@@ -221,8 +222,9 @@ def _write_trial_task(task: tuple) -> None:
 
 def _write_trial(split_dir: Path, n: int, fp: FloorPlan, task_type: str, seed: np.random.SeedSequence,
                  n_ann: int, render: bool) -> None:  # fmt: skip
-    """Make trial number ``n`` (up to 50 attempts) and write its folder: traj_data.json and raw_images/
-    (its files depend only on the arguments).
+    """Make trial number ``n`` (up to 50 attempts) and write its folder.
+
+    traj_data.json and raw_images/ (its files depend only on the arguments).
     """
     rng = np.random.default_rng(seed)
     world_seed = int(rng.integers(1 << 31))  # the trial's scene.random_seed: the world's own randomness

@@ -6,11 +6,11 @@
   so training and evaluation never run it again. Without frames (`use_images=false`) that is all; with
   frames, the per-annotation cache below holds the frame features and takes its text from the text cache.
 - "token" granularity and frames: the per-annotation cache. `feature_cache: <dir>` names its folder: built
-  there when missing or when it does not cover the training rows, used when it was made by this backbone
-  (the model's `clip_fingerprint(processor)`), refused otherwise, naming both fingerprints. Without it, the cache lives
-  in `<output_dir>/feature_cache/<split>-<fingerprint>-<granularity>`. A row is covered only when its cached
-  content digest (instruction text and frame bytes) equals the row's: edited instructions or frames under the
-  same row keys are rebuilt, never served stale.
+  there when missing or when it does not cover the training rows, used when it was made by this backbone (the
+  model's `clip_fingerprint(processor)`), refused otherwise, naming both fingerprints. Without it, the cache
+  lives in `<output_dir>/feature_cache/<split>-<fingerprint>-<granularity>`. A row is covered only when its
+  cached content digest (instruction text and frame bytes) equals the row's: edited instructions or frames
+  under the same row keys are rebuilt, never served stale.
 - `use_feature_cache`: "never" computes CLIP features on the fly; "always" builds/uses the caches; "auto"
   (default) uses what matches, builds the text cache, and builds a per-annotation cache only when the run
   makes at least two passes over the data (building costs about one pass).

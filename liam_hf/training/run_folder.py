@@ -1,4 +1,6 @@
-"""The run folder of `liam train` / `liam pretrain`: one run per folder, a lock naming it, an atomic final save.
+"""The run folder of `liam train` / `liam pretrain`.
+
+One run per folder, a lock naming it, an atomic final save.
 
 - A folder that already holds a run is refused unless `resume` (continue it) or `overwrite` (replace it:
   its checkpoints, log and model go; `feature_cache/`, keyed by what it was built from, stays).

@@ -185,7 +185,8 @@ class BatchPlan:
 
 
 class _PlanDataset(torch.utils.data.Dataset):
-    """Item k = the collated micro-batch k of this rank, counting from `start_step` (for DataLoader workers)."""
+    """Item k = the collated micro-batch k of this rank, counting from `start_step` (for DataLoader workers).
+    """
 
     def __init__(
         self, plan: BatchPlan, rows: Any, collate: Any, rank: int, start_step: int, end_step: int, pairs: bool
@@ -263,7 +264,10 @@ def combine_losses(
 
 
 def make_accelerator(cfg: TrainConfig) -> Any:
-    """Accelerator for this machine: CPU ranks under torchrun use gloo (accelerate needs cpu=True for that)."""
+    """Accelerator for this machine.
+
+    CPU ranks under torchrun use gloo (accelerate needs cpu=True for that).
+    """
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState, GradientState
     from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
@@ -327,7 +331,8 @@ def _plan_info(plan: BatchPlan | None) -> dict[str, Any] | None:
 
 @dataclass
 class _Run:
-    """What the steps of one training run share (the model and optimizer as `accelerator.prepare` made them)."""
+    """What the steps of one training run share (the model and optimizer as `accelerator.prepare` made them).
+    """
 
     cfg: TrainConfig
     accelerator: Any
@@ -522,7 +527,8 @@ def _micro_batches(run: _Run, rows: Any, collate: Any, start_step: int) -> Itera
 
 
 def _truncate_log(path: Path, start_step: int) -> None:
-    """Keep the log lines of steps up to `start_step` (a killed run may have logged steps past its checkpoint)."""
+    """Keep the log lines of steps up to `start_step` (a killed run may have logged steps past its checkpoint).
+    """
     if not path.exists():
         return
     kept = [line for line in path.read_text(encoding="utf-8").splitlines() if _log_step(line) <= start_step]
@@ -667,7 +673,10 @@ def _record(run: _Run, bar: Any, step: int, loss: float, log: dict[str, float], 
 
 
 def _validate(run: _Run, step: int) -> None:
-    """Validation metrics of step `step` (main process), logged as eval/<metric>; the best model kept in best/."""
+    """Validation metrics of step `step` (main process), logged as eval/<metric>.
+
+    The best model kept in best/.
+    """
     cfg, acc = run.cfg, run.accelerator
     if acc.is_main_process:
         metrics = run.validator(run.saved.model, run.processor)
@@ -735,8 +744,10 @@ def _save_model(folder: Path, model: Any, processor: Any, cfg: TrainConfig) -> N
 
 
 def _reseed(seed: int, step: int, micro_index: int) -> None:
-    """Seed dropout for micro-batch `micro_index` (global, over all processes) of step `step`: the same
-    micro-batch gets the same randomness whatever the process layout, and a resumed run replays exactly.
+    """Seed dropout for micro-batch `micro_index` (global, over all processes) of step `step`.
+
+    The same micro-batch gets the same randomness whatever the process layout, and a resumed run replays
+    exactly.
     """
     torch.manual_seed((seed * 1_000_003 + step * 1009 + micro_index) % (2**63 - 1))
 

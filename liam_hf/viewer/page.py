@@ -39,8 +39,10 @@ def script_json(obj: Any) -> str:
 
 
 def step_status(ep: ViewEpisode, t: int) -> str:
-    """Strip class of step t: ok, bad (action differs, or failed in a rollout), objbad (object differs on an
-    interaction), none (nothing to compare).
+    """Strip class of step t.
+
+    Ok, bad (action differs, or failed in a rollout), objbad (object differs on an interaction), none (nothing
+    to compare).
     """
     pred = ep.prediction
     if pred is None and ep.source == "rollout":
