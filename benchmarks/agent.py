@@ -86,8 +86,7 @@ def step_pair(model: Any, steps: int) -> tuple[Any, Any, float]:
 
 
 def _agent_decision(model: Any, steps: int) -> tuple[Any, float]:
-    """(the next LiamAgent.act on a raw frame, from `steps` decisions on; the image tower's FLOPs at batch 1).
-    """
+    """(the next LiamAgent.act on a raw frame after `steps` decisions, the image tower's FLOPs at batch 1)."""
     from liam_hf.processing.processing_liam import LiamProcessor
     from PIL import Image
 

@@ -93,8 +93,9 @@ def rollout_benchmark(
     num_envs: int = 40,
     compare_unbatched: bool = False,
 ) -> dict[str, Any]:
-    """Time the batched rollout (and, optionally, one episode at a time) of a saved model on `num_trials`
-    trials of `split`; returns the measurements with the CPU and torch's thread count.
+    """Time the batched rollout of a saved model on `num_trials` trials of `split`.
+
+    Optionally also one episode at a time; returns the measurements with the CPU and torch's thread count.
     """
     from liam_hf.evaluation.rollout import load_trials
     from liam_hf.loading import load_model

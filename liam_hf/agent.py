@@ -52,8 +52,9 @@ class AgentStep:
 
 
 class LiamAgent:
-    """Step-by-step LIAM policy, one episode (`reset` / `act`) or a batch in lockstep (`reset_batch` /
-    `act_batch` / `keep`).
+    """Step-by-step LIAM policy.
+
+    One episode (`reset` / `act`) or a batch in lockstep (`reset_batch` / `act_batch` / `keep`).
 
     Args:
         model: a LiamForActionPrediction (its train / eval mode is left as it is).

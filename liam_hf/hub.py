@@ -57,8 +57,9 @@ _registered = False
 
 
 def register_auto_classes() -> None:
-    """Register LIAM with AutoConfig / AutoModel / AutoModelForPreTraining / AutoProcessor, so that
-    `AutoModel.from_pretrained(folder)` works without `trust_remote_code` where liam_hf is installed.
+    """Register LIAM with AutoConfig / AutoModel / AutoModelForPreTraining / AutoProcessor.
+
+    Then `AutoModel.from_pretrained(folder)` works without `trust_remote_code` where liam_hf is installed.
     """
     global _registered
     if _registered:

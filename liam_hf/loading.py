@@ -19,7 +19,9 @@ TRAINING_CONFIG_FILE = "training_config.json"
 
 
 class CheckpointError(ValueError):
-    """A saved model folder or training checkpoint that cannot be used (missing, incomplete, another model).
+    """A saved model folder or training checkpoint that cannot be used.
+
+    Missing, incomplete, or another model's.
     """
 
 

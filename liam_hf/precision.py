@@ -78,7 +78,7 @@ def decide_precision(
 
 
 def default_device_type() -> str:
-    """ "cuda" where a GPU is visible, else "cpu" (the device training and evaluation run on)."""
+    """The device type training and evaluation run on: "cuda" where a GPU is visible, else "cpu"."""
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"

@@ -65,7 +65,9 @@ VALUE_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
 
 
 def _check_ranges(values: dict[str, Any]) -> None:
-    """Every numeric field within VALUE_RANGES (finite, of the right kind), the temperature inside its clamp.
+    """Every numeric field within VALUE_RANGES (finite, of the right kind).
+
+    Also the temperature inside its clamp.
     """
     import math
 

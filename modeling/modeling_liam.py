@@ -172,8 +172,10 @@ def _pooled_image(output: Any) -> torch.Tensor:
 
 
 def text_tower_reads_end_token(clip: nn.Module) -> bool:
-    """Whether the text tower is causal and pooled at the end token (open_clip's native tower, "argmax"
-    pooling): then a row's pooled feature depends only on its tokens up to the end token.
+    """Whether the text tower is causal and pooled at the end token.
+
+    That is open_clip's native tower with "argmax" pooling: then a row's pooled feature depends only on its
+    tokens up to the end token.
     """
     from open_clip.transformer import TextTransformer
 
@@ -799,8 +801,10 @@ class LiamPreTrainedModel(PreTrainedModel):
         return _compact(features, row_valid)
 
     def clip_fingerprint(self, processor: Any | None = None) -> str:
-        """sha256 over the CLIP weights, the open_clip config and, given the processor that feeds the model,
-        its preprocessing settings (the processor owns them): the key of the feature cache.
+        """The key of the feature cache: sha256 over what the CLIP features depend on.
+
+        The CLIP weights, the open_clip config and, given the processor that feeds the model, its
+        preprocessing settings (the processor owns them).
         """
         digest = hashlib.sha256()
         meta: dict[str, Any] = {"clip_model_config": self.config.clip_model_config}
@@ -830,8 +834,9 @@ def _compact(features: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, 
 
 @contextlib.contextmanager
 def eval_mode(module: nn.Module) -> Iterator[None]:
-    """Run `module` in eval mode and give every submodule back its own train / eval flag afterwards, so a
-    step-by-step caller never depends on, or changes, the mode its caller left the model in.
+    """Run `module` in eval mode and give every submodule back its own train / eval flag afterwards.
+
+    So a step-by-step caller never depends on, or changes, the mode its caller left the model in.
     """
     modules = list(module.modules())
     modes = [m.training for m in modules]
@@ -980,13 +985,16 @@ class LiamSteppingMixin:
 
         Args:
             episodes: from `start_episode` (updated in place).
-            pixel_values: (B, 3, S, S) the current CLIP-normalised frames, or image_embeds (B, D_clip);
-                neither when use_images=False.
+            pixel_values: (B, 3, S, S) the current CLIP-normalised frames; neither this nor image_embeds
+                when use_images=False.
+            image_embeds: (B, D_clip) the current frames' CLIP embeddings, instead of pixel_values.
             maps: (B, C, 60, 60) the current semantic maps (use_map=True).
             previous_action_ids: (B,) a_{t-1} to feed (teacher forcing); None feeds each episode's own last
                 chosen action. Must be None at step 0.
-            do_sample, temperature, generator: sample the action from softmax(logits / temperature) over the
-                real actions instead of the argmax.
+            do_sample: sample the action from softmax(logits / temperature) over the real actions instead of
+                taking the argmax.
+            temperature: the softmax temperature when sampling (> 0).
+            generator: the random generator that sampling draws from (None: torch's default).
         """
         config = self.config
         device = self.token_type_embeddings.weight.device
@@ -1405,8 +1413,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         batch: int,
         steps: int,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(B, T) the action a_{t-1} of every new step t (pad where there is none), and the action of the
-        last step when it was given (kept pending in the cache for the next step).
+        """(B, T) the action a_{t-1} of every new step t (pad where there is none).
+
+        Also the action of the last step when it was given (kept pending in the cache for the next step).
         """
         device, pad = self.token_type_embeddings.weight.device, self.config.pad_action_id
         first_step = cache.num_steps if cache is not None else 0
@@ -1526,8 +1535,7 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
     def _heads(
         self, frame_hidden: torch.Tensor, frame_features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Action logits (tied decoder), object logits (with the raw frame skip) and progress at the frames.
-        """
+        """Action logits (tied decoder), object logits (raw frame skip) and progress at the frames."""
         dtype = self.token_type_embeddings.weight.dtype
         action_logits = self.action_decoder(self.action_head(frame_hidden))
         object_logits = self.object_head(frame_hidden + self.object_skip(frame_features.to(dtype=dtype)))
@@ -1612,8 +1620,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
 def weighted_loss(
     sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor], config: LiamConfig
 ) -> torch.Tensor:
-    """`L = CE_action + w_o CE_object + w_p MSE_progress`, each term's sum divided by its step count
-    (counts over a larger batch than the sums normalise over that batch).
+    """`L = CE_action + w_o CE_object + w_p MSE_progress`, each term's sum divided by its step count.
+
+    Counts over a larger batch than the sums normalise over that batch.
     """
     weights = {"action": 1.0, "object": config.object_loss_weight, "progress": config.progress_loss_weight}
     terms = [weights[name] * sums[name] / counts[name].clamp(min=1) for name in weights if name in sums]
@@ -1633,9 +1642,10 @@ def _cross_entropy_sum(logits: torch.Tensor, targets: torch.Tensor, keep: torch.
 
 
 class LiamForContrastivePretraining(LiamPreTrainedModel):
-    """Contrastive alignment of CLIP with the actions (docs/design.md 1.6, 1.7), chosen by `config.pretraining_stage`:
-    "image-action" (pairs of consecutive frames x unique actions, both KL directions) or "triple" (plus
-    CLIP's text-image loss over episodes, weighted (1 - alpha, alpha)).
+    """Contrastive alignment of CLIP with the actions (docs/design.md 1.6, 1.7).
+
+    Chosen by `config.pretraining_stage`: "image-action" (pairs of consecutive frames x unique actions, both
+    KL directions) or "triple" (plus CLIP's text-image loss over episodes, weighted (1 - alpha, alpha)).
     """
 
     def __init__(self, config: LiamConfig) -> None:
@@ -1769,7 +1779,9 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         action_ids: torch.Tensor | None,
         step_mask: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Checked (B, T, D_clip) frame features (encoded pixels or the given embeddings) and (B, T) validity.
+        """Checked (B, T, D_clip) frame features and (B, T) validity.
+
+        The features are the encoded pixels or the given embeddings.
         """
         if action_ids is None or action_ids.ndim != 2:
             raise ValueError(f"action_ids (B, T) are required; got {_shape(action_ids)}")
@@ -1799,8 +1811,10 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         image_features: torch.Tensor,
         valid: torch.Tensor,
     ) -> torch.Tensor:
-        """(B, B) CLIP-scaled cosine similarities of each episode's mean instruction embedding (one per
-        sentence) with each episode's mean frame embedding (the triple stage, docs/design.md 1.7).
+        """(B, B) CLIP-scaled cosine similarities of instructions and frames (docs/design.md 1.7).
+
+        Each episode's mean instruction embedding (one per sentence) with each episode's mean frame embedding
+        (the triple stage).
         """
         if input_ids is not None:
             text_features, text_mask = self.encode_language(input_ids, text_attention_mask, granularity="sentence")

@@ -67,8 +67,9 @@ def _lookup_object(name: str | None, table: Mapping[str, int], where: str) -> in
 
 
 def action_id(name: str, where: str = "") -> int:
-    """Id in the default (ALFRED) vocabulary of an action given by its discrete (`LookDown_15`) or api
-    (`LookDown`) name; `<<pad>>` is padding, not an action.
+    """Id in the default (ALFRED) vocabulary of an action by its discrete or api name.
+
+    The discrete name is like `LookDown_15`, the api name `LookDown`; `<<pad>>` is padding, not an action.
     """
     return _lookup_action(name, ACTION_TO_ID, where)
 
@@ -91,7 +92,9 @@ _SENTENCE_BOUNDARY = re.compile(r"(?<=[.!?])\s+")
 
 
 def clean_text(text: str) -> str:
-    """Clean text exactly as open_clip's default CLIP tokenizer does (ftfy, HTML unescape, white space, lower).
+    """Clean text exactly as open_clip's default CLIP tokenizer does.
+
+    That is ftfy, HTML unescape, white space, lower case.
     """
     from open_clip.tokenizer import basic_clean, whitespace_clean
 
@@ -439,8 +442,9 @@ class LiamProcessor(ProcessorMixin):
         return torch.from_numpy(self._pad_rows(self._encode_ids([clean_text(t) for t in texts])))
 
     def tokenize_units(self, units: Sequence[str]) -> torch.Tensor:
-        """Token rows (N, context_length) of text units as `split_instruction` returns them (word or
-        sentence granularity): row i equals the row of unit i in `tokenize_instruction`.
+        """Token rows (N, context_length) of text units as `split_instruction` returns them.
+
+        Word or sentence granularity: row i equals the row of unit i in `tokenize_instruction`.
         """
         return torch.from_numpy(self._pad_rows(self._encode_ids(list(units))))
 

@@ -1,6 +1,7 @@
-"""Values that make no sense are refused when a config is read, naming the field and the range (issue 14
-items 7 and 9): every numeric field of the `liam` configs, and LiamConfig's own fields (also when read from a
-tampered model folder, whose missing or unexpected weights are errors too).
+"""Values that make no sense are refused when a config is read, naming the field and the range.
+
+Issue 14 items 7 and 9: every numeric field of the `liam` configs, and LiamConfig's own fields (also when read
+from a tampered model folder, whose missing or unexpected weights are errors too).
 """
 
 from __future__ import annotations

@@ -76,7 +76,9 @@ def write_trial(
     start: dict | None = None,
     object_poses: list[dict] | None = None,
 ) -> Path:
-    """Write json_2.1.0/<split>/<task>/<trial>/traj_data.json (tests splits: flat) and return the trial folder.
+    """Write json_2.1.0/<split>/<task>/<trial>/traj_data.json and return the trial folder.
+
+    The tests splits are flat.
     """
     lows = DEFAULT_LOWS if lows is None else lows
     base = root / "json_2.1.0" / split

@@ -52,8 +52,7 @@ def _jpeg(seed: int) -> bytes:
 
 @pytest.fixture
 def raw(tmp_path: Path) -> Path:
-    """Two real valid_seen trials (original format, with ``images``) with 8x8 JPEG frames, and their layouts.
-    """
+    """Two real valid_seen trials (original format, with ``images``), 8x8 JPEG frames, their layouts."""
     root = tmp_path / "alfred"
     sources = sorted((REAL / "original_samples/json_2.1.0" / SPLIT).glob("*/*/traj_data.json"))[:2]
     (root / "layouts").mkdir(parents=True)

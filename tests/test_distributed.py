@@ -41,8 +41,10 @@ COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
-    """Torchrun (and accelerate launch) with 2 processes (CPU, gloo) with micro-batch 2 == one process, micro-batch 2 x 2
-    accumulation steps: same global batches, same dropout, same weights (within float tolerance).
+    """Torchrun (and accelerate launch) with 2 processes (CPU, gloo) equal one process.
+
+    Micro-batch 2 on 2 processes == micro-batch 2 x 2 accumulation steps on one: same global batches, same
+    dropout, same weights (within float tolerance).
     """
     if shutil.which("torchrun") is None and not os.path.exists(
         os.path.join(os.path.dirname(sys.executable), "torchrun")

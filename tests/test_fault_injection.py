@@ -182,8 +182,9 @@ def _log(run: Path) -> list[dict]:
 
 
 def test_training_and_feature_cache_survive_kill_9(synth, tmp_path):
-    """Killed at seeded points (feature-cache build, steps, checkpoints, final save), then resumed or
-    restarted: the final weights and log equal those of the uninterrupted run.
+    """Killed at seeded points, then resumed or restarted: the result equals the uninterrupted run.
+
+    Points: feature-cache build, steps, checkpoints, final save; the final weights and log are compared.
     """
     ref, record = tmp_path / "ref", tmp_path / "events.json"
     ref.mkdir()

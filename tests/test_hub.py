@@ -1,5 +1,6 @@
-"""Hub plumbing: the saved folder (safetensors, auto_map, remote code), Auto* loading, the model card and
-the push payload (HfApi intercepted: there is no network).
+"""Hub plumbing: the saved folder, Auto* loading, the model card and the push payload.
+
+The folder holds safetensors, auto_map and remote code; HfApi is intercepted: there is no network.
 """
 
 from __future__ import annotations

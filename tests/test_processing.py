@@ -1,5 +1,6 @@
-"""LiamProcessor: open_clip tokenizer parity on real ALFRED text, image / action / object / map processing,
-padding, errors, and the save / load round trip.
+"""LiamProcessor: open_clip tokenizer parity on real ALFRED text, and the other inputs.
+
+Image / action / object / map processing, padding, errors, and the save / load round trip.
 """
 
 from __future__ import annotations

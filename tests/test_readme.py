@@ -1,5 +1,6 @@
-"""The README's Quick start and Data snippets, extracted from README.md and run as they stand (so the README
-cannot rot): each in a fresh interpreter, in an empty folder, offline.
+"""The README's Quick start and Data snippets, run as they stand (so the README cannot rot).
+
+Extracted from README.md, each in a fresh interpreter, in an empty folder, offline.
 """
 
 from __future__ import annotations

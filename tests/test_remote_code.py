@@ -1,6 +1,7 @@
-"""Remote code: a saved folder loads with `trust_remote_code=True` in a process where liam_hf cannot be
-imported, from a directory and from a repo id in a Hugging Face cache (HF_HUB_OFFLINE=1), and gives the
-same processor outputs and logits as the original objects.
+"""Remote code: a saved folder loads with `trust_remote_code=True` where liam_hf cannot be imported.
+
+From a directory and from a repo id in a Hugging Face cache (HF_HUB_OFFLINE=1), and gives the same processor
+outputs and logits as the original objects.
 """
 
 from __future__ import annotations

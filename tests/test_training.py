@@ -114,7 +114,9 @@ def _state(step: int) -> dict:
 
 
 def _writer(payload: str):
-    """Writes every file of a one-process checkpoint (but the state and config, written by write_checkpoint).
+    """Writes every file of a one-process checkpoint but the state and config.
+
+    Those two are written by write_checkpoint.
     """
 
     def save(d):

@@ -1,5 +1,6 @@
-"""Configs of the commands above training and evaluation (`liam demo`, `liam push`), and the config
-class of every `liam` subcommand.
+"""Configs of the commands above training and evaluation (`liam demo`, `liam push`).
+
+Also the config class of every `liam` subcommand.
 """
 
 from __future__ import annotations
@@ -67,8 +68,7 @@ class DemoConfig:
     progress_bar: bool = _help("show progress bars", default=True)
 
     def validate(self) -> None:
-        """Ranges of every field (0 trajectories or steps, a negative seed, ... are errors naming the field).
-        """
+        """Ranges of every field (0 trajectories or steps, a negative seed, ... are errors naming it)."""
         check_ranges(self, DEMO_RANGES)
 
 

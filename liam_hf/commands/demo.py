@@ -115,8 +115,9 @@ def _closed_loop(cfg: DemoConfig, model_path: Path, data: Path, out: Path) -> di
 
 
 def closed_loop_summary(closed_loop: dict[str, Any]) -> dict[str, Any]:
-    """The rollout's overall metrics per policy, and whether the model succeeds more often than every
-    baseline policy (the expert, an upper bound, aside).
+    """The rollout's overall metrics per policy, and whether the model beats every baseline policy.
+
+    The model must succeed more often than each baseline (the expert, an upper bound, aside).
     """
     metrics = {
         name: {k: v for k, v in entry["metrics"].items() if k != "per_task_type"}

@@ -139,8 +139,7 @@ def list_trials(json_root: str | os.PathLike, split: str) -> list[Path]:
 
 
 def resolve_raw_root(source: str | os.PathLike) -> Path | None:
-    """The ``json_2.1.0`` folder for ``source`` (that folder itself or its parent), or None if not raw ALFRED.
-    """
+    """The ``json_2.1.0`` folder for ``source`` (that folder or its parent), or None if not raw ALFRED."""
     path = Path(source)
     if (path / "json_2.1.0").is_dir():
         return path / "json_2.1.0"
@@ -165,7 +164,9 @@ def default_layouts_dir(json_root: Path) -> Path:
 
 
 class LayoutStore:
-    """Loads and caches ``FloorPlanN-layout.npy`` (reachable positions) and ``-openable.json`` per floor plan.
+    """Loads and caches ``FloorPlanN-layout.npy`` (reachable positions) and ``-openable.json``.
+
+    One of each per floor plan.
     """
 
     def __init__(self, layouts_dir: str | os.PathLike) -> None:

@@ -1,5 +1,6 @@
-"""Build a folder beside its destination and swap it in only when complete, so that a failed or
-interrupted build never leaves output that looks finished, and clean up what killed builds left.
+"""Build a folder beside its destination and swap it in only when complete.
+
+A failed or interrupted build never leaves output that looks finished; leftovers of killed builds are removed.
 
 A build works in ``.<name>.tmp-<pid>-<6 hex>`` next to ``<name>`` and holds an exclusive ``flock`` on that
 folder for its whole life; the kernel drops the lock when the process dies, even by ``kill -9``. An

@@ -1,5 +1,7 @@
-"""The rules every ALFRED value is checked against, defined once for the raw reader, the Parquet shards
-and the maps: finite numbers in range, file names that stay inside their folder, decodable images.
+"""The rules every ALFRED value is checked against.
+
+Defined once for the raw reader, the Parquet shards and the maps: finite numbers in range, file names that
+stay inside their folder, decodable images.
 
 A rule that fails raises ``AlfredFormatError`` naming the file, the field and what was expected.
 """

@@ -154,8 +154,9 @@ def write_shards(
     count: int,
     features: datasets.Features = FEATURES,
 ) -> tuple[list[int], int]:
-    """Write ``count`` shards of ``split`` into ``out_dir`` (one row iterable per shard), each verified by
-    reading it back; returns (rows per shard, frames in all).
+    """Write ``count`` shards of ``split`` into ``out_dir``, each verified by reading it back.
+
+    ``rows_per_shard`` holds one row iterable per shard; returns (rows per shard, frames in all).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -346,8 +347,7 @@ def push_folder_to_hub(
 
 
 def split_by_node(dataset: datasets.IterableDataset, rank: int, world_size: int) -> datasets.IterableDataset:
-    """``split_dataset_by_node`` that insists on whole shards per node (every row exactly once, no skipping).
-    """
+    """``split_dataset_by_node`` that insists on whole shards per node (every row once, no skipping)."""
     from datasets.distributed import split_dataset_by_node
 
     shards = getattr(dataset, "num_shards", None) or getattr(dataset, "n_shards", 1)

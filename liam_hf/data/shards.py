@@ -234,9 +234,11 @@ def _high_idx_rule(lists: pa.ListArray):
 
 
 def frame_problems(files: Sequence[str], stamp_dir: Path) -> list[BadRow]:
-    """Rows whose frames are not decodable images (PIL ``verify``) or lack bytes, or whose frame count is
-    neither 0 nor one per action. Each shard is checked once per version: a shard found sound leaves a
-    stamp (keyed by its path, size and mtime) in ``stamp_dir``, so later loads only ``stat`` it.
+    """Rows whose frames are not decodable images or lack bytes, or whose frame count is off.
+
+    Frames are checked with PIL ``verify``; a row has 0 frames or one per action. Each shard is checked once
+    per version: a shard found sound leaves a stamp (keyed by its path, size and mtime) in ``stamp_dir``, so
+    later loads only ``stat`` it.
     """
     bad: list[BadRow] = []
     for file in files:

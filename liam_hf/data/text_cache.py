@@ -76,8 +76,9 @@ class TextFeatureStore:
     def for_encoder(
         cls, encoder: Any, processor: Any, root: str | os.PathLike | None = None
     ) -> TextFeatureStore:
-        """The store of ``encoder``'s backbone fed by ``processor`` (its fingerprint covers both) under
-        ``root`` (default ``default_text_cache_root()``).
+        """The store of ``encoder``'s backbone fed by ``processor`` under ``root``.
+
+        The fingerprint covers both; ``root`` defaults to ``default_text_cache_root()``.
         """
         fingerprint = str(encoder.clip_fingerprint(processor))
         root = Path(root) if root is not None else default_text_cache_root()
@@ -243,8 +244,7 @@ def distinct_units(rows: Iterable[Mapping[str, Any]], processor: Any, granularit
 
 
 def padded_text(items: Sequence[np.ndarray], dim: int) -> dict[str, Any]:
-    """Per-row (m_i, D) features -> ``text_embeds`` (B, m, D) zero-padded and ``text_attention_mask`` (B, m).
-    """
+    """Per-row (m_i, D) features -> zero-padded ``text_embeds`` (B, m, D), ``text_attention_mask`` (B, m)."""
     import torch
 
     m = max((len(it) for it in items), default=0)

@@ -51,8 +51,10 @@ def blank_frames(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def ablation_metrics(model: Any, processor: Any, rows: Any, **predict_kwargs: Any) -> dict[str, dict]:
-    """{SWAPPED: metrics, BLANKED: metrics} of `model` on `rows` (keyword arguments as
-    `teacher_forced_predictions`); each metrics dict as `action_metrics` (per-class parts left out).
+    """{SWAPPED: metrics, BLANKED: metrics} of `model` on `rows`.
+
+    Keyword arguments as `teacher_forced_predictions`; each metrics dict as `action_metrics` (per-class parts
+    left out).
     """
     rows = [rows[i] for i in range(len(rows))]
     out = {}

@@ -116,8 +116,10 @@ ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram")
 
 @dataclass
 class RolloutConfig:
-    """`liam rollout`: closed-loop episodes in the synthetic environment (each policy's own actions fed
-    back), ALFRED's success, goal-condition and path-length-weighted rates beside baseline policies.
+    """`liam rollout`: closed-loop episodes in the synthetic environment.
+
+    Each policy's own actions are fed back; ALFRED's success, goal-condition and path-length-weighted rates
+    beside baseline policies.
     """
 
     model_path: str | None = _help("saved LiamForActionPrediction folder (`liam train` output)", default=None)

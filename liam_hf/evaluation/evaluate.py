@@ -87,8 +87,10 @@ def teacher_forced_predictions(
 
 
 def text_features_for(model: torch.nn.Module, processor: Any, rows: Any) -> Any:
-    """The text cache's lookup for `rows` when the model reads frozen word / sentence features without
-    frames (encoding only units no run has encoded yet), else None (the towers run in the forward pass).
+    """The text cache's lookup for `rows`, or None when the towers run in the forward pass.
+
+    A lookup serves a model that reads frozen word / sentence features without frames (encoding only units no
+    run has encoded yet).
     """
     from liam_hf.data.text_cache import ROW_GRANULARITIES, text_lookup_for
 

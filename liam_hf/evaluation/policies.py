@@ -156,8 +156,10 @@ class RandomPolicy(BatchPolicy):
 
 
 class HistoryPolicy(BatchPolicy):
-    """The k-gram action-history baseline fed its own actions, with the most frequent train object class
-    of the chosen action (of all interactions when that action never occurs in train).
+    """The k-gram action-history baseline fed its own actions.
+
+    The object is the most frequent train object class of the chosen action (of all interactions when that
+    action never occurs in train).
     """
 
     def __init__(self, baseline: HistoryBaseline, object_for: Mapping[str, str]) -> None:

@@ -123,8 +123,9 @@ def _rates(records: Sequence[EpisodeRecord]) -> dict[str, float]:
 
 
 def success_metrics(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
-    """ALFRED's SR, GC and their path-length-weighted versions (fractions in [0, 1]), overall and per task
-    type, plus mean path lengths and how the episodes ended.
+    """ALFRED's SR, GC and their path-length-weighted versions (fractions in [0, 1]).
+
+    Overall and per task type, plus mean path lengths and how the episodes ended.
     """
     out: dict[str, Any] = _rates(records)
     out["ends"] = {reason: sum(r.end == reason for r in records) for reason in END_REASONS}
@@ -215,8 +216,9 @@ def run_policy(
     progress_bar: bool = True,
     description: str | None = None,
 ) -> list[EpisodeRecord]:
-    """Roll `policy` out on every trial, `num_envs` environments at a time (one batch of the policy each),
-    and return the episode records in the trials' order.
+    """Roll `policy` out on every trial, `num_envs` environments at a time.
+
+    One batch of the policy each; returns the episode records in the trials' order.
     """
     from tqdm.auto import tqdm
 
@@ -314,8 +316,10 @@ def write_rollouts(results: Mapping[str, Any], settings: Mapping[str, Any], outp
 
 
 def load_trials(data_source: str, split: str, max_episodes: int | None = None) -> list[Trial]:
-    """The trials of a split of a synthetic ALFRED folder (one per trial, annotation 0, as the environment
-    plays them), with their expert plans; refuses Parquet / Hub sources and splits without plans.
+    """The trials of a split of a synthetic ALFRED folder, with their expert plans.
+
+    One per trial, annotation 0, as the environment plays them; refuses Parquet / Hub sources and splits
+    without plans.
     """
     from liam_hf.data.alfred import resolve_raw_root
     from liam_hf.data.errors import DataError

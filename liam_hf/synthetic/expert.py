@@ -115,8 +115,9 @@ class Episode:
 
     # -- interactions: check the class names the instance, record, then change the world --
     def check_resolves(self, cls: str, oid: str) -> None:
-        """The class of an interaction must resolve to the instance the expert means, as it will when an
-        environment replays the action by class (Retry when it would not).
+        """The class of an interaction must resolve to the instance the expert means.
+
+        It will when an environment replays the action by class (Retry when it would not).
         """
         try:
             inst = resolve(self.world, cls)

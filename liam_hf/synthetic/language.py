@@ -112,7 +112,7 @@ STEP_TEMPLATES = {
 
 
 def _camel_words(name: str) -> str:
-    """ "RemoteControl" -> "remote control"."""
+    """A class name in words: "RemoteControl" -> "remote control"."""
     out = []
     for ch in name:
         if ch.isupper() and out:
@@ -127,7 +127,7 @@ def names(cls: str) -> list[str]:
 
 
 def _article(word: str) -> str:
-    """ "apple" -> "an apple"."""
+    """The word with its indefinite article: "apple" -> "an apple"."""
     return ("an " if word[0] in "aeiou" else "a ") + word
 
 

@@ -1,5 +1,7 @@
-"""The semantic map of an episode, one step at a time, rasterised by ``liam_hf.data.maps`` exactly as
-``semantic_maps`` rasterises a recorded row, so closed-loop inputs equal the training inputs.
+"""The semantic map of an episode, one step at a time.
+
+Rasterised by ``liam_hf.data.maps`` exactly as ``semantic_maps`` rasterises a recorded row, so closed-loop
+inputs equal the training inputs.
 
 ``semantic_maps`` computes all steps of a row at once from dead-reckoned poses (expert actions never fail);
 an environment knows the true pose after each action (a blocked move leaves it in place), so this class

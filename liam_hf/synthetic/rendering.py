@@ -58,7 +58,9 @@ def _static_geometry(fp: FloorPlan) -> tuple[tuple, list]:
 
 
 def thing_boxes(world: World, t: Thing) -> list[Box]:
-    """The boxes that draw a thing (a desk lamp: stand and shade, lit when on; a sliced object: its slices).
+    """The boxes that draw a thing.
+
+    A desk lamp: stand and shade, lit when on; a sliced object: its slices.
     """
     w, h, d = t.size()
     if t.rot % 180 == 90:

@@ -274,7 +274,9 @@ def _pick_two_obj_and_place(x: Expert, s: Setup) -> tuple[str, str]:
 
 
 def _look_at_obj_in_light(x: Expert, s: Setup) -> tuple[str, str]:
-    """Take the object to a floor lamp (or the desk lamp, half the time when there are both) and switch it on.
+    """Take the object to a floor lamp and switch it on.
+
+    The desk lamp instead, half the time when there are both.
     """
     x.fetch(s)
     ep, fp = x.ep, x.fp
@@ -298,7 +300,10 @@ def _look_at_obj_in_light(x: Expert, s: Setup) -> tuple[str, str]:
 
 
 def _appliance(x: Expert, s: Setup, cls: str, kind: str) -> None:
-    """Heat (microwave: put in, close, run, open, take out, close) or cool (fridge: the same without running).
+    """Heat or cool the object.
+
+    Heat: in the microwave (put in, close, run, open, take out, close); cool: in the fridge, the same without
+    running.
     """
     ep = x.ep
     app = {r.cls: r for r in x.fp.receptacles}[cls]

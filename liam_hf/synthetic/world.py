@@ -1,5 +1,6 @@
-"""The state of the synthetic world during an episode and the rules of every action, shared by the expert
-that writes the dataset and by the environment.
+"""The state of the synthetic world during an episode and the rules of every action.
+
+Shared by the expert that writes the dataset and by the environment.
 
 A ``World`` holds the agent's grid pose and camera horizon, the movable things (objects and the desk lamp)
 with the receptacle each stands on or in, what the agent holds, which receptacles are open, what is

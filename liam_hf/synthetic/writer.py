@@ -68,8 +68,10 @@ def _trial_json(
 
 
 def _write_layouts(fp: FloorPlan, out: Path) -> None:
-    """ALFRED's per-floor-plan layout files (reachable positions, object classes, openable receptacles) and
-    the synthetic room itself (``FloorPlanN-synthetic.json``, which environments rebuild the world from).
+    """ALFRED's per-floor-plan layout files and the synthetic room itself.
+
+    The layout files hold reachable positions, object classes and openable receptacles;
+    ``FloorPlanN-synthetic.json`` is what environments rebuild the world from.
     """
     (out / SYNTHETIC_FILE.format(number=fp.number)).write_text(
         json.dumps(floor_plan_to_json(fp), sort_keys=True)

@@ -185,7 +185,9 @@ class BatchPlan:
 
 
 class _PlanDataset(torch.utils.data.Dataset):
-    """Item k = the collated micro-batch k of this rank, counting from `start_step` (for DataLoader workers).
+    """Item k = the collated micro-batch k of this rank, counting from `start_step`.
+
+    A map-style dataset, so that DataLoader workers collate the micro-batches.
     """
 
     def __init__(
@@ -331,7 +333,9 @@ def _plan_info(plan: BatchPlan | None) -> dict[str, Any] | None:
 
 @dataclass
 class _Run:
-    """What the steps of one training run share (the model and optimizer as `accelerator.prepare` made them).
+    """What the steps of one training run share.
+
+    The model and optimizer are those `accelerator.prepare` made.
     """
 
     cfg: TrainConfig
@@ -527,7 +531,9 @@ def _micro_batches(run: _Run, rows: Any, collate: Any, start_step: int) -> Itera
 
 
 def _truncate_log(path: Path, start_step: int) -> None:
-    """Keep the log lines of steps up to `start_step` (a killed run may have logged steps past its checkpoint).
+    """Keep the log lines of steps up to `start_step`.
+
+    A killed run may have logged steps past its checkpoint.
     """
     if not path.exists():
         return
@@ -755,8 +761,9 @@ def _reseed(seed: int, step: int, micro_index: int) -> None:
 def _global_counts(
     micro: list[dict[str, torch.Tensor]], model: Any, accelerator: Any
 ) -> dict[str, torch.Tensor]:
-    """Step counts of each loss term over every micro-batch of every process (the global batch), by the
-    model's own rule (`loss_masks`); needed before the first backward, so read from the labels alone.
+    """Step counts of each loss term over every micro-batch of every process (the global batch).
+
+    By the model's own rule (`loss_masks`); needed before the first backward, so read from the labels alone.
     """
     totals: dict[str, torch.Tensor] = {}
     for batch in micro:

@@ -12,8 +12,10 @@ from liam_hf.config_files import config_field as _help
 
 @dataclass
 class ViewConfig:
-    """`liam view`: self-contained HTML pages per episode (and an index) of a dataset split, of the saved
-    predictions of `liam evaluate --save_predictions`, or of the rollouts of `liam rollout`.
+    """`liam view`: self-contained HTML pages per episode (and an index).
+
+    Of a dataset split, of the saved predictions of `liam evaluate --save_predictions`, or of the rollouts of
+    `liam rollout`.
     """
 
     data_source: str | None = _help(

@@ -1,7 +1,7 @@
-"""One self-contained HTML page per episode, and the index listing them.
+r"""One self-contained HTML page per episode, and the index listing them.
 
 Everything that comes from a data or predictions file is escaped: text with `html.escape`, the JSON payload
-with ``<`` written as ``\\u003c`` so no string can close its ``<script>`` element; the page's Content
+with ``<`` written as ``\u003c`` so no string can close its ``<script>`` element; the page's Content
 Security Policy allows no network access. Beside the script-driven panels the page holds a plain table with
 one row per step (true and predicted action and object), so it reads without JavaScript too.
 """
