@@ -164,10 +164,11 @@ def markdown(record: dict[str, Any]) -> str:
     """The headline figures as a Markdown table (figure, goal, measured, met), with the machine."""
     m = record["machine"]
     lines = [
-        f"{record['mode']} run; CPU {m['cpu']} ({m['logical_cpus']} logical CPUs; flags {' '.join(m['cpu_flags'])});",
+        f"{record['mode']} run; CPU {m['cpu']} ({m['logical_cpus']} logical CPUs; flags "
+        f"{' '.join(m['cpu_flags'])});",
         (
-            f"torch {m['torch']}, {m['torch_threads']} threads; 1-minute load average {m['load_average_1min']} "
-            f"before, {record['machine_after']['load_average_1min']} after."
+            f"torch {m['torch']}, {m['torch_threads']} threads; 1-minute load average "
+            f"{m['load_average_1min']} before, {record['machine_after']['load_average_1min']} after."
         ),
         "",
         "| figure | goal | measured | met |",
@@ -182,7 +183,8 @@ def markdown(record: dict[str, Any]) -> str:
         p = record["precision"]
         lines.append(f"| `precision` (auto) | bf16 only if native | {p['auto']} | {p['reason']} |")
         lines.append(
-            f"| fp32 / bf16 matmul GFLOP/s | | {p['fp32_matmul_gflops']:.1f} / {p['bf16_matmul_gflops']:.1f} | |"
+            f"| fp32 / bf16 matmul GFLOP/s | | {p['fp32_matmul_gflops']:.1f} / {p['bf16_matmul_gflops']:.1f} "
+            "| |"
         )
     if "memory" in record:
         mem = record["memory"]
@@ -193,7 +195,8 @@ def markdown(record: dict[str, Any]) -> str:
     if "cli_help" in record:
         c = record["cli_help"]
         lines.append(
-            f"| slowest `liam ... --help`, s | < 2 | {c['slowest_s']:.2f} | {'yes' if c['slowest_s'] < 2 else 'no'} |"
+            f"| slowest `liam ... --help`, s | < 2 | {c['slowest_s']:.2f} | "
+            f"{'yes' if c['slowest_s'] < 2 else 'no'} |"
         )
     return "\n".join(lines) + "\n"
 

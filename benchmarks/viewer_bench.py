@@ -89,9 +89,9 @@ def measure(page: Path, repeats: int) -> dict[str, float]:
             opens.append(browser.open(page, ready=READY))
             ready.append(float(browser.evaluate("document.body.dataset.readyMs")) / 1000)
         step_ms = browser.evaluate(
-            "(() => { const v = window.liamViewer, n = document.getElementById('slider').max | 0;"
-            " const t0 = performance.now(); for (let i = 0; i <= n; i++) v.show(i);"
-            " return (performance.now() - t0) / (n + 1); })()"
+            "(() => { const v = window.liamViewer, n = document.getElementById('slider').max | 0; const t0 = "
+            "performance.now(); for (let i = 0; i <= n; i++) v.show(i); return (performance.now() - t0) / (n "
+            "+ 1); })()"
         )
     return {
         "open_s_first": round(opens[0], 3),
@@ -106,7 +106,8 @@ def measure(page: Path, repeats: int) -> dict[str, float]:
 def markdown_table(results: dict) -> str:
     """The results as the Markdown table docs/viewer.md shows."""
     lines = [
-        "| page (235 steps) | size MB | open s: median | min | max | first | page's own clock, median s | ms per step |",
+        "| page (235 steps) | size MB | open s: median | min | max | first | page's own clock, median s | ms "
+        "per step |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in results["pages"].items():
@@ -116,8 +117,8 @@ def markdown_table(results: dict) -> str:
             f"{r['ms_per_step_shown']:.1f} |"
         )
     lines.append(
-        f"\n{results['cpu']}, {results['chromium']}, 1-minute load average {results['load_average_1min_at_start']} "
-        "at the start (2 vCPUs shared with other jobs)."
+        f"\n{results['cpu']}, {results['chromium']}, 1-minute load average "
+        f"{results['load_average_1min_at_start']} at the start (2 vCPUs shared with other jobs)."
     )
     return "\n".join(lines)
 

@@ -142,7 +142,8 @@ class LiamAgent:
         for i, frame in enumerate(frames):
             if frame is None:
                 raise ValueError(
-                    f"act() needs the current frame (a PIL image or an HxWx3 uint8 array): {self._where('frame', i)}"
+                    "act() needs the current frame (a PIL image or an HxWx3 uint8 array): "
+                    f"{self._where('frame', i)}"
                 )
             if (
                 isinstance(frame, torch.Tensor)
@@ -187,7 +188,8 @@ class LiamAgent:
                 ids.append(self.processor.encode_actions([action], where)[0])
             elif not 0 <= int(action) < self.model.config.num_real_actions:
                 raise ValueError(
-                    f"{where} must be an action id in [0, {self.model.config.num_real_actions}); got {int(action)}"
+                    f"{where} must be an action id in [0, {self.model.config.num_real_actions}); got "
+                    f"{int(action)}"
                 )
             else:
                 ids.append(int(action))

@@ -108,8 +108,8 @@ def _results_rows(results: Mapping[str, Mapping[str, float]] | None) -> list[tup
     for split, metrics in (results or {}).items():
         if not isinstance(metrics, Mapping):
             raise TypeError(
-                f"results[{split!r}] must map metric names to numbers (e.g. {{'accuracy': 78.1, 'macro_f1': 70.2}}), "
-                f"got {type(metrics).__name__}"
+                f"results[{split!r}] must map metric names to numbers (e.g. {{'accuracy': 78.1, 'macro_f1': "
+                f"70.2}}), got {type(metrics).__name__}"
             )
         for metric, value in metrics.items():
             try:
@@ -136,16 +136,16 @@ CITATION = """```bibtex
 
 LIMITATIONS = (
     (
-        "- Evaluated teacher-forced (the expert's previous actions fed in), the paper's protocol; closed-loop "
-        "success in a simulator is a different, harder measure."
+        "- Evaluated teacher-forced (the expert's previous actions fed in), the paper's protocol; "
+        "closed-loop success in a simulator is a different, harder measure."
     ),
     (
         "- Object classes are predicted, not segmentation masks: ALFRED's leaderboard needs a mask per "
         "interaction, which this model does not produce."
     ),
     (
-        "- Semantic maps are rasterised from the trajectory metadata (start pose, object positions, actions), not "
-        "from depth; a deployed robot needs its own mapping."
+        "- Semantic maps are rasterised from the trajectory metadata (start pose, object positions, "
+        "actions), not from depth; a deployed robot needs its own mapping."
     ),
     (
         "- The CLIP towers are frozen in end-to-end training; without pretrained CLIP weights (a random-init "
@@ -282,14 +282,14 @@ def _description(config: Any, pretraining: bool) -> str:
     if pretraining:
         stage = getattr(config, "pretraining_stage", "image-action")
         text += (
-            f"\n\nThis is a contrastive pre-training checkpoint (stage `{stage}`): its CLIP towers and action "
-            "embedding initialise an action-prediction model with "
+            f"\n\nThis is a contrastive pre-training checkpoint (stage `{stage}`): its CLIP towers and "
+            "action embedding initialise an action-prediction model with "
             "`LiamForActionPrediction.from_pretraining(path)`."
         )
     if str(getattr(config, "clip_model_name", "")).startswith("MobileCLIP"):
         text += (
-            "\n\nThe paper's MobileCLIP-S0 has no open_clip config; this model uses the nearest one open_clip "
-            f"ships ({config.clip_model_name})."
+            "\n\nThe paper's MobileCLIP-S0 has no open_clip config; this model uses the nearest one "
+            f"open_clip ships ({config.clip_model_name})."
         )
     return text
 
@@ -306,7 +306,8 @@ def usage_snippet(config: Any, source: str, pretraining: bool = False) -> str:
         "",
         f'model = {auto_class}.from_pretrained("{source}", trust_remote_code=True).eval()',
         f'processor = AutoProcessor.from_pretrained("{source}", trust_remote_code=True)',
-        'instruction = ["Put a clean mug in the coffee machine.", "Turn left and go to the sink.", "Pick up the mug."]',
+        'instruction = ["Put a clean mug in the coffee machine.", "Turn left and go to the sink.", "Pick up '
+        'the mug."]',
         'actions = ["RotateLeft_90", "MoveAhead_25", "<<stop>>"]',
     ]
     inputs = ["instructions=[instruction]", "actions=[actions]"]
@@ -316,7 +317,8 @@ def usage_snippet(config: Any, source: str, pretraining: bool = False) -> str:
     if use_map:
         channels = getattr(config, "map_channels", 4)
         code.append(
-            f"maps = np.zeros((len(actions), {channels}, 240, 240), dtype=np.float32)  # (T, C, H, W) semantic maps"
+            f"maps = np.zeros((len(actions), {channels}, 240, 240), dtype=np.float32)  # (T, C, H, W) "
+            "semantic maps"
         )
         inputs.append("maps=[maps]")
     code.append(f'batch = processor({", ".join(inputs)}, return_tensors="pt")')
@@ -357,8 +359,8 @@ def _results_section(rows: list[tuple[str, str, float]], results_table: str | No
         (
             "Teacher-forced per-step action prediction (the true previous actions are fed in), padding "
             "ignored. F1 is macro-F1: the mean of the per-class F1 over the 13 real classes (12 actions and "
-            "`<<stop>>`) that occur in the ground truth or the predictions. The paper does not say how its F1 "
-            "averages, so compare F1 with its Table 2 with care."
+            "`<<stop>>`) that occur in the ground truth or the predictions. The paper does not say how its "
+            "F1 averages, so compare F1 with its Table 2 with care."
         ),
     ]
     return lines

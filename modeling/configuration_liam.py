@@ -35,8 +35,8 @@ def lookup_open_clip_config(name: str) -> dict[str, Any]:
     cfg = open_clip.get_model_config(name)
     if cfg is None:
         raise ValueError(
-            f"clip_model_name={name!r} is not an open_clip model config; pass clip_model_config=<dict> "
-            f"or one of open_clip.list_models() (e.g. 'ViT-B-32', 'RN50', 'MobileCLIP2-S0')"
+            f"clip_model_name={name!r} is not an open_clip model config; pass clip_model_config=<dict> or "
+            "one of open_clip.list_models() (e.g. 'ViT-B-32', 'RN50', 'MobileCLIP2-S0')"
         )
     return copy.deepcopy(cfg)
 
@@ -316,7 +316,9 @@ def _check_settings(
         raise ValueError(f"pretraining_stage={pretraining_stage!r}; expected one of {PRETRAINING_STAGES}")
 
 
-def _check_sizes(hidden_size: int, num_attention_heads: int, num_input_actions: int, triple_alpha: float) -> None:
+def _check_sizes(
+    hidden_size: int, num_attention_heads: int, num_input_actions: int, triple_alpha: float
+) -> None:
     """Raise on a size or weight outside its range, naming it and what is expected."""
     if hidden_size % num_attention_heads != 0:
         raise ValueError(

@@ -135,8 +135,8 @@ def load_clip_weights(clip: nn.Module, state_dict: dict[str, torch.Tensor], sour
             return f"{items[:8]}{' ...' if len(items) > 8 else ''} ({len(items)})"
 
         raise ValueError(
-            f"the weights in {source} do not fit the open_clip architecture {name!r}: "
-            f"missing keys {_few(missing)}, unexpected keys {_few(unexpected)}, shape mismatches {_few(mismatched)}"
+            f"the weights in {source} do not fit the open_clip architecture {name!r}: missing keys "
+            f"{_few(missing)}, unexpected keys {_few(unexpected)}, shape mismatches {_few(mismatched)}"
         )
     clip.load_state_dict(state_dict, strict=True)
 
@@ -153,8 +153,8 @@ def resolve_open_clip_pretrained(name: str, pretrained: str) -> tuple[str, dict[
     tag_cfg = open_clip.get_pretrained_cfg(name, pretrained)
     if not tag_cfg:
         raise ValueError(
-            f"pretrained={pretrained!r} is neither an existing file nor an open_clip pretrained tag of {name!r}; "
-            f"tags: {open_clip.list_pretrained_tags_by_model(name)}"
+            f"pretrained={pretrained!r} is neither an existing file nor an open_clip pretrained tag of "
+            f"{name!r}; tags: {open_clip.list_pretrained_tags_by_model(name)}"
         )
     path = open_clip.download_pretrained(tag_cfg)
     extra = {k: tag_cfg[k] for k in ("mean", "std", "interpolation", "resize_mode") if k in tag_cfg}
@@ -199,8 +199,8 @@ def encode_text_tokens(clip: nn.Module, input_ids: torch.Tensor) -> torch.Tensor
         tower = clip.text
         if not isinstance(tower, TextTransformer) or tower.cls_emb is not None:
             raise ValueError(
-                f"language_granularity='token' needs open_clip's native text transformer; this backbone's text tower "
-                f"is {type(tower).__name__}"
+                "language_granularity='token' needs open_clip's native text transformer; this backbone's "
+                f"text tower is {type(tower).__name__}"
             )
         x, attn_mask = tower._embeds(input_ids)
         x = tower.transformer(x, attn_mask=attn_mask)
@@ -525,7 +525,9 @@ def _check_extra_kwargs(kwargs: dict[str, Any]) -> None:
     """Refuse unknown inputs, and output flags this model cannot honour (instead of ignoring them)."""
     asked = [name for name in _OUTPUT_FLAGS if kwargs.get(name)]
     if asked:
-        raise ValueError(f"{asked}: this model has no fusion Transformer, so it has no attentions or hidden states")
+        raise ValueError(
+            f"{asked}: this model has no fusion Transformer, so it has no attentions or hidden states"
+        )
     unknown = sorted(set(kwargs) - _IGNORED_INPUTS - set(_OUTPUT_FLAGS))
     if unknown:
         raise TypeError(f"unexpected model inputs {unknown}")
@@ -620,12 +622,14 @@ class LiamPreTrainedModel(PreTrainedModel):
         except RuntimeError as err:
             if "mismatched_sizes" not in str(err):
                 raise
-            config = cls.config_class.from_pretrained(args[0] if args else kwargs["pretrained_model_name_or_path"])
+            config = cls.config_class.from_pretrained(
+                args[0] if args else kwargs["pretrained_model_name_or_path"]
+            )
             raise ValueError(
                 f"the checkpoint's weights do not fit its config ({config.num_actions} action_names, "
                 f"{config.num_objects} object_names, hidden_size {config.hidden_size}): the vocabularies or "
-                "sizes in config.json are not the ones the weights were trained with (shape mismatch; the load "
-                "report above names the tensors)"
+                "sizes in config.json are not the ones the weights were trained with (shape mismatch; the "
+                "load report above names the tensors)"
             ) from err
         kinds = ["missing_keys", "unexpected_keys"]
         if not kwargs.get("ignore_mismatched_sizes"):
@@ -635,8 +639,8 @@ class LiamPreTrainedModel(PreTrainedModel):
             where = args[0] if args else kwargs.get("pretrained_model_name_or_path")
             found = "; ".join(f"{len(v)} {k.replace('_', ' ')} (e.g. {v[:3]})" for k, v in bad.items() if v)
             raise ValueError(
-                f"{where}: the saved weights do not match {cls.__name__}: {found}; "
-                "pass allow_missing_weights=True to load anyway with those tensors random"
+                f"{where}: the saved weights do not match {cls.__name__}: {found}; pass "
+                "allow_missing_weights=True to load anyway with those tensors random"
             )
         model._after_load()
         return (model, info) if want_info else model
@@ -777,8 +781,8 @@ class LiamPreTrainedModel(PreTrainedModel):
         if text_attention_mask is not None:
             if tuple(text_attention_mask.shape) != (batch, rows):
                 raise ValueError(
-                    f"text_attention_mask must have shape (B, L) = {(batch, rows)} with input_ids; "
-                    f"got {_shape(text_attention_mask)}"
+                    f"text_attention_mask must have shape (B, L) = {(batch, rows)} with input_ids; got "
+                    f"{_shape(text_attention_mask)}"
                 )
             row_valid = row_valid & text_attention_mask.to(row_valid.device).bool()
         dim = self.config.clip_embed_dim
@@ -965,7 +969,8 @@ class LiamSteppingMixin:
             raise ValueError(f"previous_action_ids must have shape ({batch},); got {tuple(previous.shape)}")
         if bool(((previous < 0) | (previous >= pad)).any()):
             raise ValueError(
-                f"previous_action_ids of step {t} must be real action ids in [0, {pad}); got {previous.tolist()}"
+                f"previous_action_ids of step {t} must be real action ids in [0, {pad}); got "
+                f"{previous.tolist()}"
             )
         return previous
 
@@ -1261,9 +1266,13 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         batch, steps = (language.batch, 0) if batch < 0 else (batch, steps)
         valid = self._step_validity(step_mask, batch, steps, use_cache)
         frame_features = self._frame_features(pixel_values, image_embeds, maps, valid, batch, steps)
-        prev_actions, pending = self._previous_actions_of_steps(action_ids, previous_action_ids, cache, batch, steps)
+        prev_actions, pending = self._previous_actions_of_steps(
+            action_ids, previous_action_ids, cache, batch, steps
+        )
         tokens = self._step_tokens(language, frame_features, prev_actions, maps, valid, cache)
-        layers = self._run_layers(tokens, cache, use_cache, bool(output_attentions), bool(output_hidden_states))
+        layers = self._run_layers(
+            tokens, cache, use_cache, bool(output_attentions), bool(output_hidden_states)
+        )
         if layers.cache is not None:  # what the next step on the cache needs
             layers.cache.text_length, layers.cache.pending_action_ids = language.text_length, pending
             layers.cache.num_steps = language.first_step + steps
@@ -1322,7 +1331,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
             if batch < 0:
                 raise ValueError("past_key_values was given without any new step inputs")
             if cache.batch_size != batch:
-                raise ValueError(f"past_key_values holds batch size {cache.batch_size}; the new steps have {batch}")
+                raise ValueError(
+                    f"past_key_values holds batch size {cache.batch_size}; the new steps have {batch}"
+                )
         return batch, steps
 
     def _embed_language(
@@ -1347,7 +1358,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
                 raise ValueError(
                     f"text_embeds must have shape (B, m, {config.clip_embed_dim}); got {_shape(text_embeds)}"
                 )
-            if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+            if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(
+                text_embeds.shape[:2]
+            ):
                 raise ValueError(
                     f"text_attention_mask must have shape (B, m) = {tuple(text_embeds.shape[:2])} with "
                     f"text_embeds; got {_shape(text_attention_mask)}"
@@ -1374,7 +1387,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         else:
             valid = step_mask.to(device=device, dtype=torch.bool)
         if use_cache and not bool(valid.all()):
-            raise ValueError("use_cache needs every step real (step_mask all ones); run padded batches without it")
+            raise ValueError(
+                "use_cache needs every step real (step_mask all ones); run padded batches without it"
+            )
         if bool((valid[:, 1:] & ~valid[:, :-1]).any()):
             raise ValueError("step_mask must mark real steps first, then padding")
         return valid
@@ -1403,7 +1418,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
             return image_embeds.to(device)
         if pixel_values is not None:
             return self.encode_frames(pixel_values, valid)
-        raise ValueError("pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip) are required (use_images=True)")
+        raise ValueError(
+            "pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip) are required (use_images=True)"
+        )
 
     def _previous_actions_of_steps(
         self,
@@ -1426,9 +1443,12 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
             action_ids = action_ids.to(device)
             if first_step > 0 and pending is None:
                 raise ValueError(
-                    f"the cache has no action for step {first_step - 1}; pass previous_action_ids for the new steps"
+                    f"the cache has no action for step {first_step - 1}; pass previous_action_ids for the "
+                    "new steps"
                 )
-            first = pending if pending is not None else torch.full((batch,), pad, dtype=torch.long, device=device)
+            first = (
+                pending if pending is not None else torch.full((batch,), pad, dtype=torch.long, device=device)
+            )
             return torch.cat([first.unsqueeze(1), action_ids[:, :-1]], dim=1), action_ids[:, -1]
         if steps == 0:
             return torch.zeros(batch, 0, dtype=torch.long, device=device), None
@@ -1437,8 +1457,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         if first_step == 0 and steps == 1:
             return torch.full((batch, 1), pad, dtype=torch.long, device=device), None
         raise ValueError(
-            f"action_ids (B, T) are required for {steps} step(s) starting at step {first_step} "
-            "(or previous_action_ids when stepping on a cache)"
+            f"action_ids (B, T) are required for {steps} step(s) starting at step {first_step} (or "
+            "previous_action_ids when stepping on a cache)"
         )
 
     def _step_tokens(
@@ -1459,7 +1479,10 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         dtype = self.token_type_embeddings.weight.dtype
         batch, steps = valid.shape
         t0 = language.first_step
-        if int(language.text_length.max().item() if batch else 0) + t0 + steps > config.max_position_embeddings:
+        if (
+            int(language.text_length.max().item() if batch else 0) + t0 + steps
+            > config.max_position_embeddings
+        ):
             raise ValueError(
                 f"language ({int(language.text_length.max())} tokens) + {t0 + steps} steps exceed "
                 f"max_position_embeddings={config.max_position_embeddings}"
@@ -1484,13 +1507,18 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
                 map_embeds = map_embeds.to(encoded.dtype).index_put((valid,), encoded)
             parts.append((map_embeds, TOKEN_MAP, step_index, valid, step_pos))
         hidden = torch.cat([p[0] for p in parts], dim=1)
-        token_type = torch.cat([torch.full(p[2].shape, p[1], dtype=torch.long, device=device) for p in parts], dim=1)
+        token_type = torch.cat(
+            [torch.full(p[2].shape, p[1], dtype=torch.long, device=device) for p in parts], dim=1
+        )
         positions = torch.cat([p[4] for p in parts], dim=1).clamp(min=0)
         hidden = hidden + self.token_type_embeddings(token_type)
         hidden = hidden + sinusoidal_positions(positions, hidden.shape[-1]).to(hidden.dtype)
         hidden = self.embed_dropout(self.embed_norm(hidden))
         return _Tokens(
-            hidden, token_type, torch.cat([p[2] for p in parts], dim=1), torch.cat([p[3] for p in parts], dim=1)
+            hidden,
+            token_type,
+            torch.cat([p[2] for p in parts], dim=1),
+            torch.cat([p[3] for p in parts], dim=1),
         )
 
     def _run_layers(
@@ -1607,7 +1635,9 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         masks = self.loss_masks(labels, object_labels, step_mask)
         sums = {"action": _cross_entropy_sum(action_logits, labels, masks["action"])}
         if object_labels is not None:
-            sums["object"] = _cross_entropy_sum(object_logits, object_labels.to(labels.device), masks["object"])
+            sums["object"] = _cross_entropy_sum(
+                object_logits, object_labels.to(labels.device), masks["object"]
+            )
         if progress is not None:
             valid = masks["progress"]
             length = valid.sum(dim=1, keepdim=True).clamp(min=1).to(progress.dtype)
@@ -1786,7 +1816,9 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         if action_ids is None or action_ids.ndim != 2:
             raise ValueError(f"action_ids (B, T) are required; got {_shape(action_ids)}")
         if (pixel_values is None) == (image_embeds is None):
-            raise ValueError("pass exactly one of pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip)")
+            raise ValueError(
+                "pass exactly one of pixel_values (B, T, 3, S, S) or image_embeds (B, T, D_clip)"
+            )
         frames = pixel_values if pixel_values is not None else image_embeds
         if tuple(frames.shape[:2]) != tuple(action_ids.shape):
             name = "pixel_values" if pixel_values is not None else "image_embeds"
@@ -1817,13 +1849,19 @@ class LiamForContrastivePretraining(LiamPreTrainedModel):
         (the triple stage).
         """
         if input_ids is not None:
-            text_features, text_mask = self.encode_language(input_ids, text_attention_mask, granularity="sentence")
+            text_features, text_mask = self.encode_language(
+                input_ids, text_attention_mask, granularity="sentence"
+            )
         elif text_embeds is not None:
-            if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(text_embeds.shape[:2]):
+            if text_attention_mask is None or tuple(text_attention_mask.shape) != tuple(
+                text_embeds.shape[:2]
+            ):
                 raise ValueError("text_attention_mask (B, m) is required with text_embeds (B, m, D)")
             text_features, text_mask = text_embeds, text_attention_mask.bool()
         else:
-            raise ValueError("the triple stage needs input_ids (B, L, 77) or text_embeds + text_attention_mask")
+            raise ValueError(
+                "the triple stage needs input_ids (B, L, 77) or text_embeds + text_attention_mask"
+            )
         if text_features.shape[0] != image_features.shape[0]:
             raise ValueError(
                 f"language batch size {text_features.shape[0]} != frames batch size {image_features.shape[0]}"

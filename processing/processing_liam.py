@@ -52,7 +52,8 @@ def _lookup_action(name: str, table: Mapping[str, int], where: str) -> int:
         place = f" in {where}" if where else ""
         real = [n for n in table if n != PAD_ACTION]
         raise ValueError(
-            f"unknown action {name!r}{place}; expected one of {real} or an ALFRED api name {list(API_TO_DISCRETE)}"
+            f"unknown action {name!r}{place}; expected one of {real} or an ALFRED api name "
+            f"{list(API_TO_DISCRETE)}"
         )
     return table[discrete]
 
@@ -62,7 +63,9 @@ def _lookup_object(name: str | None, table: Mapping[str, int], where: str) -> in
         return table[NO_OBJECT]
     if name not in table:
         place = f" in {where}" if where else ""
-        raise ValueError(f"unknown object class {name!r}{place}; expected one of the {len(table)} classes {list(table)}")
+        raise ValueError(
+            f"unknown object class {name!r}{place}; expected one of the {len(table)} classes {list(table)}"
+        )
     return table[name]
 
 
@@ -188,8 +191,14 @@ def image_preprocess_settings(
 def _decode(ids: Any, names: Sequence[str], what: str) -> Any:
     """Names of integer ids, nested as the ids are."""
     if isinstance(ids, (torch.Tensor, np.ndarray)):
-        if ids.dtype.is_floating_point if isinstance(ids, torch.Tensor) else np.issubdtype(ids.dtype, np.floating):
-            raise TypeError(f"decode needs integer {what} ids, got {_describe(ids)} (take .argmax(-1) of logits)")
+        if (
+            ids.dtype.is_floating_point
+            if isinstance(ids, torch.Tensor)
+            else np.issubdtype(ids.dtype, np.floating)
+        ):
+            raise TypeError(
+                f"decode needs integer {what} ids, got {_describe(ids)} (take .argmax(-1) of logits)"
+            )
         ids = ids.tolist()
     if isinstance(ids, (list, tuple)):
         return [_decode(i, names, what) for i in ids]
@@ -291,8 +300,8 @@ class LiamProcessor(ProcessorMixin):
             clip_model_config = open_clip.get_model_config(name)
             if clip_model_config is None:
                 raise ValueError(
-                    f"unknown open_clip model name {name!r}; pass clip_model_config (an open_clip model config "
-                    "dict) or one of open_clip.list_models()"
+                    f"unknown open_clip model name {name!r}; pass clip_model_config (an open_clip model "
+                    "config dict) or one of open_clip.list_models()"
                 )
         check_tokenizer_supported(clip_model_config, name)
         text_cfg = _open_clip_text_cfg(clip_model_config)
@@ -357,10 +366,18 @@ class LiamProcessor(ProcessorMixin):
             expected["map_channels"] = config.map_channels
         found = {key: getattr(self, key) for key in expected}
         if found.get("image_size") is not None and isinstance(found["image_size"], list):
-            found["image_size"] = found["image_size"][0] if len(set(found["image_size"])) == 1 else found["image_size"]
-        wrong = [key for key in expected if found[key] != expected[key] and not (key == "map_channels" and found[key] is None)]
+            found["image_size"] = (
+                found["image_size"][0] if len(set(found["image_size"])) == 1 else found["image_size"]
+            )
+        wrong = [
+            key
+            for key in expected
+            if found[key] != expected[key] and not (key == "map_channels" and found[key] is None)
+        ]
         if wrong:
-            detail = "; ".join(f"{key}: processor {found[key]!r}, model config {expected[key]!r}" for key in wrong)
+            detail = "; ".join(
+                f"{key}: processor {found[key]!r}, model config {expected[key]!r}" for key in wrong
+            )
             raise ValueError(f"the processor does not match the model: {detail}")
 
     def save_pretrained(self, save_directory: Any, push_to_hub: bool = False, **kwargs: Any) -> Any:
@@ -623,8 +640,8 @@ class LiamProcessor(ProcessorMixin):
             if maps.shape[-1] == self.map_channels:
                 hint = " (it looks channels-last: transpose (T, H, W, C) to (T, C, H, W))"
             raise ValueError(
-                f"{where}: expected {self.map_channels} map channels in dim 1 of (T, C, H, W), "
-                f"got shape {tuple(maps.shape)}{hint}"
+                f"{where}: expected {self.map_channels} map channels in dim 1 of (T, C, H, W), got shape "
+                f"{tuple(maps.shape)}{hint}"
             )
         if height % MAP_SIZE or width % MAP_SIZE or height == 0 or width == 0:
             raise ValueError(
@@ -643,8 +660,8 @@ class LiamProcessor(ProcessorMixin):
     def _check_batch_list(value: Any, name: str, batch_size: int | None = None) -> None:
         if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
             raise TypeError(
-                f"{name} must be a list with one entry per episode, got {_describe(value)}; "
-                f"wrap a single episode as [{name.removesuffix('s')}]"
+                f"{name} must be a list with one entry per episode, got {_describe(value)}; wrap a single "
+                f"episode as [{name.removesuffix('s')}]"
             )
         if batch_size is not None and len(value) != batch_size:
             raise ValueError(f"{name} has {len(value)} episodes but the batch has {batch_size}")
@@ -697,7 +714,8 @@ class LiamProcessor(ProcessorMixin):
             if isinstance(episode, (Image.Image, np.ndarray, torch.Tensor)) and not is_stack:
                 raise TypeError(
                     f"frames[{i}] must be the list of frames of episode {i} (or a (T, H, W, 3) uint8 array), "
-                    f"got a single {_describe(episode)}; for one episode pass frames=[[frame_0, frame_1, ...]]"
+                    f"got a single {_describe(episode)}; for one episode pass frames=[[frame_0, frame_1, "
+                    "...]]"
                 )
         nonempty = [i for i, f in enumerate(frames) if f is not None and len(f) > 0]
         if not nonempty:
@@ -705,8 +723,8 @@ class LiamProcessor(ProcessorMixin):
         if len(nonempty) != len(frames):
             empty = [i for i in range(len(frames)) if i not in nonempty]
             raise ValueError(
-                f"frames are given for episodes {nonempty} but empty for episodes {empty}; "
-                "give frames for every episode or for none"
+                f"frames are given for episodes {nonempty} but empty for episodes {empty}; give frames for "
+                "every episode or for none"
             )
         return frames
 
@@ -725,7 +743,9 @@ class LiamProcessor(ProcessorMixin):
             raise ValueError(f"episode {i}: the per-step inputs differ in length ({detail} steps)")
         return episode
 
-    def _batch_steps(self, step_inputs: Mapping[str, Sequence[Any]], batch_size: int) -> dict[str, np.ndarray]:
+    def _batch_steps(
+        self, step_inputs: Mapping[str, Sequence[Any]], batch_size: int
+    ) -> dict[str, np.ndarray]:
         """Pad the episodes' step arrays to (B, T, ...): action ids with pad, labels with IGNORE_INDEX."""
         episodes = [self._episode_steps(step_inputs, i) for i in range(batch_size)]
         lengths = np.asarray([len(next(iter(ep.values()))) for ep in episodes], dtype=np.int64)

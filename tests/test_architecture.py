@@ -78,14 +78,20 @@ def layer_of(module: str) -> str:
     if head == "train":  # `python -m liam_hf.train`, the launcher entry point of the commands
         return "commands"
     if head not in ALLOWED:
-        raise AssertionError(f"{module}: no layer in tests/test_architecture.py ALLOWED; add it and document it")
+        raise AssertionError(
+            f"{module}: no layer in tests/test_architecture.py ALLOWED; add it and document it"
+        )
     return head
 
 
 def package_modules() -> dict[str, Path]:
     """Dotted module name -> file, for liam_hf/ and the remote-code folders."""
     out: dict[str, Path] = {}
-    for root, prefix in ((REPO / "liam_hf", "liam_hf"), (REPO / "modeling", "liam_hf.modeling"), (REPO / "processing", "liam_hf.processing")):
+    for root, prefix in (
+        (REPO / "liam_hf", "liam_hf"),
+        (REPO / "modeling", "liam_hf.modeling"),
+        (REPO / "processing", "liam_hf.processing"),
+    ):
         for file in sorted(root.rglob("*.py")):
             rel = file.relative_to(root).with_suffix("").parts
             name = ".".join((prefix, *rel))
@@ -125,8 +131,8 @@ def test_imports_follow_the_layering(module):
             continue
         target = layer_of(name)
         assert target in allowed, (
-            f"{file.relative_to(REPO)}:{line}: layer {layer!r} imports {name} (layer {target!r}); "
-            f"{layer!r} may import {sorted(allowed)} (docs/architecture.md)"
+            f"{file.relative_to(REPO)}:{line}: layer {layer!r} imports {name} (layer {target!r}); {layer!r} "
+            f"may import {sorted(allowed)} (docs/architecture.md)"
         )
 
 

@@ -41,7 +41,9 @@ def _batch(processor: LiamProcessor) -> dict[str, torch.Tensor]:
 
 def test_a_single_image_as_frames_is_a_clear_error(processor):
     image = Image.fromarray(_frames(1)[0])
-    with pytest.raises(TypeError, match=r"frames\[0\] must be the list of frames of episode 0.*frames=\[\[frame_0"):
+    with pytest.raises(
+        TypeError, match=r"frames\[0\] must be the list of frames of episode 0.*frames=\[\[frame_0"
+    ):
         processor(frames=[image])
     with pytest.raises(TypeError, match=r"frames\[0\] must be the list of frames"):
         processor(instructions=["go"], frames=[_frames(1)[0]], actions=[["<<stop>>"]])
@@ -117,7 +119,9 @@ def test_attn_implementation_eager_is_honoured(model, processor, tmp_path, monke
     batch = _batch(processor)
     calls = []
     sdpa = torch.nn.functional.scaled_dot_product_attention
-    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", lambda *a, **k: calls.append(1) or sdpa(*a, **k))
+    monkeypatch.setattr(
+        torch.nn.functional, "scaled_dot_product_attention", lambda *a, **k: calls.append(1) or sdpa(*a, **k)
+    )
     with torch.no_grad():
         out = eager(**batch)
         eager_calls = len(calls)

@@ -186,7 +186,9 @@ def test_with_a_tiny_liam_backbone(rows, tmp_path: Path, tiny_clip_config: dict)
     model = LiamForActionPrediction(config).eval()
     proc = LiamProcessor.from_config(config)
     out = build_feature_cache(rows, model, proc, tmp_path / "cache", batch_size=8)
-    got = FeatureLookup(load_feature_cache(out, model.clip_fingerprint(proc), granularity="sentence"))(rows[0])
+    got = FeatureLookup(load_feature_cache(out, model.clip_fingerprint(proc), granularity="sentence"))(
+        rows[0]
+    )
     with torch.no_grad():
         ids = proc.tokenize_instruction([rows[0]["goal"], *rows[0]["instructions"]], "sentence")
         np.testing.assert_allclose(got["text_embeds"], model.get_text_features(ids).numpy(), atol=1e-5)

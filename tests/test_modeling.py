@@ -96,7 +96,9 @@ def test_processor_image_settings_follow_the_config_preprocess_cfg():
     clip = copy.deepcopy(TINY_CLIP_CONFIG)
     clip["preprocess_cfg"] = {"mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
     processor = LiamProcessor.from_config(tiny_config(clip_model_config=clip))
-    assert processor.image_mean == [0.0] * 3 and processor.image_std == [1.0] * 3 and processor.image_size == 32
+    assert (
+        processor.image_mean == [0.0] * 3 and processor.image_std == [1.0] * 3 and processor.image_size == 32
+    )
     processor = LiamProcessor.from_config(tiny_config(clip_preprocess_cfg={"mean": [0.5] * 3}))
     assert processor.image_mean == [0.5] * 3
 
@@ -483,7 +485,8 @@ def test_weights_of_another_architecture_are_a_clear_error(tmp_path):
     torch.save(_tiny_clip_weights(width=64), path)
     with pytest.raises(
         ValueError,
-        match=r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs model \(77, 32\)",
+        match=r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs "
+            r"model \(77, 32\)",
     ):
         LiamForActionPrediction.from_open_clip(
             "tiny",

@@ -96,7 +96,9 @@ def test_processor_and_model_must_agree(tmp_path):
 
 
 def test_a_checkpoint_with_another_vocabulary_size_fails_at_load(tmp_path):
-    LiamForActionPrediction(tiny_liam_config(use_map=False, action_names=SHORT_ACTIONS)).save_pretrained(tmp_path)
+    LiamForActionPrediction(tiny_liam_config(use_map=False, action_names=SHORT_ACTIONS)).save_pretrained(
+        tmp_path
+    )
     raw = json.loads((tmp_path / "config.json").read_text())
     raw["action_names"] = list(ACTIONS)
     raw.pop("id2label"), raw.pop("label2id")

@@ -34,7 +34,8 @@ COMMANDS: dict[str, tuple[type, str]] = {
     "predict": (PredictConfig, "roll the agent out on episodes without a plan, write actions per task id"),
     "rollout": (
         RolloutConfig,
-        "closed loop in the synthetic environment: ALFRED's success rates of the model beside baseline policies",
+        "closed loop in the synthetic environment: ALFRED's success rates of the model beside baseline "
+        "policies",
     ),
     "push": (PushConfig, "upload model + processor + model card to the Hub (--dry-run writes the folder)"),
     "view": (ViewConfig, "self-contained HTML pages (and GIFs) of episodes, predictions or rollouts"),

@@ -59,7 +59,8 @@ class DemoConfig:
         "give the end-to-end model the semantic maps (slower: a conv over 60x60 per step)", default=False
     )
     mixed_precision: Literal["auto", "no", "bf16", "fp16"] = _help(
-        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 (no)",
+        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 "
+        "(no)",
         default="auto",
     )
     rollout: bool = _help(

@@ -147,7 +147,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
     precision, why = decide_precision(cfg.mixed_precision, default_device_type())
     print(
-        f"[demo] mixed precision {cfg.mixed_precision} -> {'fp32' if precision == 'no' else precision} ({why})"
+        f"[demo] mixed precision {cfg.mixed_precision} -> {'fp32' if precision == 'no' else precision} "
+        f"({why})"
     )
 
     def lap(name: str, start: float) -> None:

@@ -210,7 +210,8 @@ def _read_layout(layout_file: Path) -> dict[str, list]:
         raise AlfredFormatError(
             layout_file,
             "<npy>",
-            f"row {i} {'xz'[j]} is {arr[i, j]}; expected finite positions with |value| <= {POSITION_LIMIT_M:g}",
+            f"row {i} {'xz'[j]} is {arr[i, j]}; expected finite positions with |value| <= "
+            f"{POSITION_LIMIT_M:g}",
         )
     return {"x": arr[:, 0].astype(np.float32).tolist(), "z": arr[:, 1].astype(np.float32).tolist()}
 
@@ -358,7 +359,8 @@ def _step_class(
             raise AlfredFormatError(
                 file,
                 f"{where}.api_action.objectId",
-                f"object class {obj!r} is not in the {len(OBJECT_TO_ID)}-class vocabulary (docs/design.md, 6.2); "
+                f"object class {obj!r} is not in the {len(OBJECT_TO_ID)}-class vocabulary (docs/design.md, "
+                "6.2); "
                 "pass unknown_objects='no_object' to map it to NoObject",
             )
         if unknown_counts is not None:

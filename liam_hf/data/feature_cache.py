@@ -315,8 +315,8 @@ def load_feature_cache(
     if info.get("fingerprint") != expected_fingerprint:
         raise FeatureCacheMismatchError(
             f"feature cache {path} was built with backbone fingerprint {info.get('fingerprint')!r}, but the "
-            f"model's CLIP fingerprint is {expected_fingerprint!r}: the features belong to another backbone or "
-            "preprocessing; rebuild the cache with build_feature_cache for this model"
+            f"model's CLIP fingerprint is {expected_fingerprint!r}: the features belong to another backbone "
+            "or preprocessing; rebuild the cache with build_feature_cache for this model"
         )
     if granularity is not None and info.get("granularity") != granularity:
         raise FeatureCacheMismatchError(
@@ -398,8 +398,9 @@ class FeatureLookup:
             for i, (it, n) in enumerate(zip(items, lengths, strict=True)):
                 if len(it["image_embeds"]) < n:
                     raise ValueError(
-                        f"feature cache has {len(it['image_embeds'])} frame embeddings for {self.key(rows[i])}, "
-                        f"{n} steps were asked for (rows without frames need use_images=False)"
+                        f"feature cache has {len(it['image_embeds'])} frame embeddings for "
+                        f"{self.key(rows[i])}, {n} steps were asked for (rows without frames need "
+                        "use_images=False)"
                     )
                 embeds[i, :n] = it["image_embeds"][:n]
             out["image_embeds"] = torch.from_numpy(embeds)

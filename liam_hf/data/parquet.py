@@ -110,8 +110,8 @@ def _frame_cell(frame: Any, shard: Path) -> dict[str, Any]:
     """A frame as a shard stores it: ``{"bytes", "path"}`` with the bytes present (path = bare file name)."""
     if not isinstance(frame, Mapping) or not isinstance(frame.get("bytes"), bytes):
         raise TypeError(
-            f"{shard}: frames are stored as bytes; expected {{'bytes': <image bytes>, 'path': <name>}}, "
-            f"got {type(frame).__name__}"
+            f"{shard}: frames are stored as bytes; expected {{'bytes': <image bytes>, 'path': <name>}}, got "
+            f"{type(frame).__name__}"
         )
     return {"bytes": frame["bytes"], "path": frame.get("path")}
 
@@ -353,7 +353,8 @@ def split_by_node(dataset: datasets.IterableDataset, rank: int, world_size: int)
     shards = getattr(dataset, "num_shards", None) or getattr(dataset, "n_shards", 1)
     if shards % world_size:
         raise ValueError(
-            f"{shards} shards do not divide evenly over {world_size} nodes; rebuild with --num-shards a multiple "
-            f"of {world_size} (or use datasets.distributed.split_dataset_by_node, which then skips examples)"
+            f"{shards} shards do not divide evenly over {world_size} nodes; rebuild with --num-shards a "
+            f"multiple of {world_size} (or use datasets.distributed.split_dataset_by_node, which then skips "
+            "examples)"
         )
     return split_dataset_by_node(dataset, rank=rank, world_size=world_size)

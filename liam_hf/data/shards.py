@@ -228,7 +228,8 @@ def _high_idx_rule(lists: pa.ListArray):
         "high_idx",
         sorted(first),
         lambda r: (
-            f"high_idx {first[r]:g} is negative, missing or goes back; subgoal indices are >= 0 and never decrease"
+            f"high_idx {first[r]:g} is negative, missing or goes back; subgoal indices are >= 0 and never "
+            "decrease"
         ),
     )
 

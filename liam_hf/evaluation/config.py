@@ -33,7 +33,8 @@ class EvalConfig:
     )
     batch_size: int = _help("episodes per forward pass", default=8)
     mixed_precision: Literal["auto", "no", "bf16", "fp16"] = _help(
-        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 (no)",
+        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 "
+        "(no)",
         default="auto",
     )
     baseline_orders: list[int] = _help(

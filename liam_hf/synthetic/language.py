@@ -52,7 +52,8 @@ INSIDE_PREP = {"Cabinet", "Fridge", "Microwave", "Sink", "GarbageCan", "Box"}
 
 GOAL_TEMPLATES = {
     "pick_and_place_simple": [
-        "Put {a_obj} {prep} the {recep}.", "Place {a_obj} {prep} the {recep}.", "Move {a_obj} to the {recep}.",
+        "Put {a_obj} {prep} the "
+        "{recep}.", "Place {a_obj} {prep} the {recep}.", "Move {a_obj} to the {recep}.",
         "Pick up {a_obj} and put it {prep} the {recep}.", "Take the {obj} from the {src} to the {recep}.",
         "Set {a_obj} {prep} the {recep}.",
     ],
@@ -85,7 +86,8 @@ GOAL_TEMPLATES = {
     ],
 }  # fmt: skip
 GOTO_TEMPLATES = {
-    "ahead": ["Walk forward to the {dest}.", "Go straight to the {dest}.", "Head to the {dest} in front of you.",
+    "ahead": ["Walk forward to the "
+        "{dest}.", "Go straight to the {dest}.", "Head to the {dest} in front of you.",
               "Go to the {dest}."],
     "left": ["Turn left and go to the {dest}.", "Turn to your left and walk to the {dest}.",
              "Go left to the {dest}.", "Head to the {dest} on your left."],
@@ -99,15 +101,18 @@ STEP_TEMPLATES = {
                "Grab the {obj}.", "Pick up the {obj}."],
     "put": ["Put the {obj} {prep} the {recep}.", "Place the {obj} {prep} the {recep}.",
             "Set the {obj} down {prep} the {recep}.", "Leave the {obj} {prep} the {recep}."],
-    "heat": ["Heat the {obj} in the microwave, then take it out.", "Warm the {obj} in the microwave and remove it.",
+    "heat": ["Heat the {obj} in the microwave, then take it "
+        "out.", "Warm the {obj} in the microwave and remove it.",
              "Put the {obj} in the microwave, turn it on, then take the {obj} out."],
-    "cool": ["Chill the {obj} in the fridge, then take it out.", "Cool the {obj} in the refrigerator and remove it.",
+    "cool": ["Chill the {obj} in the fridge, then take it "
+        "out.", "Cool the {obj} in the refrigerator and remove it.",
              "Put the {obj} in the fridge, close it, then take the {obj} back out."],
     "clean": ["Rinse the {obj} in the sink, then pick it up.", "Wash the {obj} under the faucet and take it.",
               "Put the {obj} in the sink, run the water, then pick it up."],
     "toggle": ["Turn on the {lamp}.", "Switch on the {lamp}.", "Turn the {lamp} on."],
     "slice": ["Cut the {obj} with the knife.", "Slice the {obj}.", "Use the knife to slice the {obj}."],
-    "pickup_slice": ["Pick up a slice of {obj}.", "Take a piece of the sliced {obj}.", "Grab a slice of {obj}."],
+    "pickup_slice": ["Pick up a slice of "
+        "{obj}.", "Take a piece of the sliced {obj}.", "Grab a slice of {obj}."],
 }  # fmt: skip
 
 

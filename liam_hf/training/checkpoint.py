@@ -178,8 +178,8 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
         raise CheckpointError(f"checkpoint folder not found: {path}")
     if not (path / STATE_FILE).is_file() or not (path / CONFIG_FILE).is_file():
         raise CheckpointError(
-            f"{path} is not a complete liam checkpoint (no {STATE_FILE} / {CONFIG_FILE}); "
-            "was it written by `liam train` / `liam pretrain`?"
+            f"{path} is not a complete liam checkpoint (no {STATE_FILE} / {CONFIG_FILE}); was it written by "
+            "`liam train` / `liam pretrain`?"
         )
     state = _read_json(path / STATE_FILE)
     _check_state(state, path)
@@ -268,13 +268,13 @@ def load_training_state(folder: Path, state: dict[str, Any], objs: TrainingState
 
     if state["scaler"] != (objs.scaler is not None):
         raise CheckpointError(
-            f"{folder}: the checkpoint {'has' if state['scaler'] else 'has no'} fp16 gradient scaler, this run "
-            f"{'has none' if state['scaler'] else 'has one'}; resume with the same mixed_precision"
+            f"{folder}: the checkpoint {'has' if state['scaler'] else 'has no'} fp16 gradient scaler, this "
+            f"run {'has none' if state['scaler'] else 'has one'}; resume with the same mixed_precision"
         )
     if rank >= state["world_size"]:
         raise CheckpointError(
-            f"{folder}: written by {state['world_size']} process(es), this is process {rank}; "
-            "resume with the same number of processes"
+            f"{folder}: written by {state['world_size']} process(es), this is process {rank}; resume with "
+            "the same number of processes"
         )
     try:
         load_model(objs.model, str(folder / MODEL_FILE), strict=True)
@@ -341,7 +341,8 @@ def _load_optimizer(path: Path, optimizer: Any) -> None:
             raise CheckpointError(f"{path}: unexpected tensor {key!r}")
         if name != "step" and value.shape != params[int(index)].shape:
             raise CheckpointError(
-                f"{path}: {key} has shape {tuple(value.shape)}, the parameter {tuple(params[int(index)].shape)}"
+                f"{path}: {key} has shape {tuple(value.shape)}, the parameter "
+                f"{tuple(params[int(index)].shape)}"
             )
         state.setdefault(int(index), {})[name] = value
     try:

@@ -86,7 +86,8 @@ class TrainConfig:
     num_epochs: int | None = _help("epochs (ignored when max_steps is set)", default=None)
     max_steps: int | None = _help("optimisation steps in total (overrides num_epochs)", default=None)
     mixed_precision: Literal["auto", "no", "bf16", "fp16"] = _help(
-        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 (no)",
+        "auto: bf16 where the hardware runs it natively (CUDA with bf16, AMX / AVX512_BF16 CPUs), else fp32 "
+        "(no)",
         default="auto",
     )
     seed: int = _help("random seed (data order, dropout, init)", default=0)
@@ -135,7 +136,8 @@ class TrainConfig:
             raise ConfigError("set num_epochs or max_steps")
         if self.min_learning_rate > self.learning_rate:
             raise ConfigError(
-                f"min_learning_rate ({self.min_learning_rate}) must be <= learning_rate ({self.learning_rate})"
+                f"min_learning_rate ({self.min_learning_rate}) must be <= learning_rate "
+                f"({self.learning_rate})"
             )
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite exclude each other: continue the run or replace it")

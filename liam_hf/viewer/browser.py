@@ -146,7 +146,8 @@ class Chromium:
         result = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True})
         if "exceptionDetails" in result:
             raise BrowserError(
-                f"{expression!r} raised {result['exceptionDetails'].get('text')}: {result['exceptionDetails']}"
+                f"{expression!r} raised {result['exceptionDetails'].get('text')}: "
+                f"{result['exceptionDetails']}"
             )
         return result["result"].get("value")
 

@@ -116,7 +116,8 @@ def _strip(ep: ViewEpisode) -> str:
     for t, action in enumerate(ep.actions):
         guess = pred.actions[t] if pred is not None and t < len(pred.actions) else "-"
         cells.append(
-            f'<span data-step="{t}" class="{step_status(ep, t)}" title="{t}: {_e(action)} / {_e(guess)}"></span>'
+            f'<span data-step="{t}" class="{step_status(ep, t)}" title="{t}: {_e(action)} / '
+            f'{_e(guess)}"></span>'
         )
     return "".join(cells)
 
@@ -124,8 +125,8 @@ def _strip(ep: ViewEpisode) -> str:
 def _channel_boxes(ep: ViewEpisode) -> str:
     colors = channel_colors(len(ep.channels))
     return "".join(
-        f'<label><input type="checkbox" value="{c}"{" checked" if c in DEFAULT_CHANNELS else ""}> '
-        f'<span class="sw" style="background:rgb{tuple(colors[c])}"></span> {_e(name)}</label>'
+        f'<label><input type="checkbox" value="{c}"{" checked" if c in DEFAULT_CHANNELS else ""}> <span '
+        f'class="sw" style="background:rgb{tuple(colors[c])}"></span> {_e(name)}</label>'
         for c, name in enumerate(ep.channels)
     )
 

@@ -127,7 +127,8 @@ def rollout_episode(
     ep.extra = {
         "policy": record.get("policy", "?"),
         "success": "yes" if record.get("success") else "no",
-        "goal conditions": f"{record.get('goal_conditions_met', 0)} / {record.get('goal_conditions_total', 0)}",
+        "goal conditions": f"{record.get('goal_conditions_met', 0)} / "
+            f"{record.get('goal_conditions_total', 0)}",
         "failed actions": len(failures),
         "end": record.get("end", "?"),
         "expert steps": record.get("expert_length", "?"),
