@@ -33,7 +33,8 @@ from benchmarks.common import (
 )
 
 SECTIONS = (
-    "precision", "train_step", "agent", "feature_extraction", "data", "memory", "cli_help", "synthetic", "demo",
+    "precision", "train_step", "agent", "feature_extraction", "data", "memory", "cli_help", "synthetic",
+    "demo",
 )  # fmt: skip
 FULL = {"episodes": 16, "raw_episodes": 4, "repeats": 3, "agent_repeats": 10, "feature_trials": 8,
         "data_episodes": 256, "help_repeats": 3, "synthetic_trials": 24, "agent_steps": 100}  # fmt: skip
@@ -86,8 +87,9 @@ def demo_section() -> dict[str, Any]:
     """`liam demo` wall time in a fresh process, from a fresh folder."""
     out = Path(tempfile.mkdtemp(prefix="liam-bench-demo-")) / "demo"
     start = time.perf_counter()
-    subprocess.run([str(Path(sys.executable).with_name("liam")), "demo", "--out", str(out), "--no-progress_bar"],
-                   cwd=REPO, check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+    liam = str(Path(sys.executable).with_name("liam"))
+    subprocess.run([liam, "demo", "--out", str(out), "--no-progress_bar"], cwd=REPO, check=True,
+                   stdout=subprocess.DEVNULL)  # fmt: skip
     seconds = time.perf_counter() - start
     summary = json.loads((out / "results" / "demo_summary.json").read_text())
     return {

@@ -142,7 +142,7 @@ def load_clip_weights(clip: nn.Module, state_dict: dict[str, torch.Tensor], sour
 
 
 def resolve_open_clip_pretrained(name: str, pretrained: str) -> tuple[str, dict[str, Any]]:
-    """A local checkpoint file, or an open_clip pretrained tag (downloaded: the only place anything downloads).
+    """A local checkpoint file, or an open_clip pretrained tag (downloaded: nothing else downloads).
 
     Returns the file path and the tag's preprocessing / architecture settings ({} for a local file).
     """

@@ -125,7 +125,7 @@ def test_defaults_and_shipped_values_pass():
         load_config(cls)
 
 
-# --- item 9: LiamConfig ranges and strict weights ------------------------------------------------------------
+# --- item 9: LiamConfig ranges and strict weights -----------------------------------------------------------
 
 
 @pytest.mark.parametrize(

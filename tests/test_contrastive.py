@@ -44,7 +44,8 @@ def test_image_action_loss_equals_a_hand_computation_with_repeated_actions():
     for i, row in enumerate(s):
         i2a += -(row[targets[i]] - math.log(sum(math.exp(v) for v in row)))
     i2a /= 4
-    # A2I: column j's target spreads 1/count_j over its pairs; KL = sum q (log q - log softmax_col), per column
+    # A2I: column j's target spreads 1/count_j over its pairs;
+    # KL = sum q (log q - log softmax_col), per column
     a2i = 0.0
     for j in range(2):
         column = [row[j] for row in s]

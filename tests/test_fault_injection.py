@@ -215,7 +215,7 @@ def test_training_and_feature_cache_survive_kill_9(synth, tmp_path):
         shutil.rmtree(trial)
 
 
-# --- the Parquet build ---------------------------------------------------------------------------------------
+# --- the Parquet build --------------------------------------------------------------------------------------
 
 
 def _build(root: Path, out: Path, *extra: str) -> Callable[[], None]:

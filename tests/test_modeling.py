@@ -143,7 +143,7 @@ def test_attention_mask_follows_design_1_4():
         assert torch.equal(mask[8], mask[3]) and torch.equal(mask[6], mask[3])
 
 
-# --- causality (docs/design.md 1.4 invariant) --------------------------------------------------------------------
+# --- causality (docs/design.md 1.4 invariant) ---------------------------------------------------------------
 
 
 @pytest.mark.parametrize("num_input_actions", [1, 0, 2])
@@ -235,7 +235,7 @@ def test_cache_misuse_is_a_clear_error(model):
             model(**ep, step_mask=torch.tensor([[1, 1, 0]]), use_cache=True)
 
 
-# --- save / load, features ------------------------------------------------------------------------------------
+# --- save / load, features ----------------------------------------------------------------------------------
 
 
 def test_save_load_gives_identical_outputs_text_path_included(model, tmp_path):
@@ -334,7 +334,7 @@ def test_fingerprint_reads_the_processors_preprocessing():
     assert not hasattr(model.config, "image_mean")
 
 
-# --- inputs without pixels / maps ------------------------------------------------------------------------------
+# --- inputs without pixels / maps ---------------------------------------------------------------------------
 
 
 def test_use_images_false_uses_one_learned_frame_vector():
@@ -349,7 +349,7 @@ def test_use_images_false_uses_one_learned_frame_vector():
         model(input_ids=ep["input_ids"], action_ids=ep["action_ids"], maps=ep["maps"])
 
 
-# --- losses ---------------------------------------------------------------------------------------------------
+# --- losses -------------------------------------------------------------------------------------------------
 
 
 def test_loss_terms_follow_design_1_5(model):
@@ -375,7 +375,7 @@ def test_loss_terms_follow_design_1_5(model):
     torch.testing.assert_close(out.loss_object, ce(out.object_logits[0], objects[0]))
 
 
-# --- input errors ------------------------------------------------------------------------------------------------
+# --- input errors -------------------------------------------------------------------------------------------
 
 
 def test_mismatched_steps_and_shapes_are_clear_errors(model):
@@ -428,7 +428,7 @@ def test_processor_batches_run_through_the_model(model):
     assert out.action_logits.shape == (2, 3, 14) and torch.isfinite(out.loss)
 
 
-# --- open_clip backbones and checkpoints -------------------------------------------------------------------------
+# --- open_clip backbones and checkpoints --------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(

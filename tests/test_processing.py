@@ -22,7 +22,8 @@ from liam_hf.processing.processing_liam import (
 )
 from PIL import Image
 
-#: Where the real ALFRED annotations are looked for: $LIAM_ALFRED_JSON, ../shared beside the repo, /work/shared.
+#: Where the real ALFRED annotations are looked for:
+#: $LIAM_ALFRED_JSON, ../shared beside the repo, /work/shared.
 _ALFRED_CANDIDATES = [
     os.environ.get("LIAM_ALFRED_JSON", ""),
     os.path.join(os.path.dirname(__file__), "..", "..", "shared", "alfred", "json_2.1.0"),
@@ -340,8 +341,9 @@ def test_mismatched_lengths_name_the_episode_and_lengths(processor):
 
 
 def test_save_and_load_give_the_same_outputs(tmp_path):
-    proc = LiamProcessor.from_open_clip("MobileCLIP-S1", pretrained="datacompdr", language_granularity="sentence",
-                                        map_channels=4)  # fmt: skip
+    proc = LiamProcessor.from_open_clip(
+        "MobileCLIP-S1", pretrained="datacompdr", language_granularity="sentence", map_channels=4
+    )
     proc.save_pretrained(tmp_path)
     loaded = LiamProcessor.from_pretrained(tmp_path)
     kwargs = {

@@ -96,10 +96,15 @@ EXPERTS = [
         ["RotateLeft_90", "MoveAhead_25", "PickupObject", "MoveAhead_25", "PutObject", "<<stop>>"],
         [None, None, "Apple", None, "Fridge", None],
     ),
-    ("look_at_obj_in_light", ["MoveAhead_25", "PickupObject", "ToggleObjectOn", "<<stop>>"], [None, "Book", "DeskLamp", None]),
+    (
+        "look_at_obj_in_light",
+        ["MoveAhead_25", "PickupObject", "ToggleObjectOn", "<<stop>>"],
+        [None, "Book", "DeskLamp", None],
+    ),
     (
         "pick_heat_then_place_in_recep",
-        ["LookDown_15", "OpenObject", "PickupObject", "CloseObject", "RotateRight_90", "MoveAhead_25", "MoveAhead_25", "<<stop>>"],
+        ["LookDown_15", "OpenObject", "PickupObject", "CloseObject", "RotateRight_90", "MoveAhead_25",
+         "MoveAhead_25", "<<stop>>"],
         [None, "Fridge", "Egg", "Fridge", None, None, None, None],
     ),
 ]  # fmt: skip

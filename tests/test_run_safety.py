@@ -196,7 +196,7 @@ def test_foreign_or_incomplete_checkpoint_is_refused(stopped, tamper, match, tmp
         read_checkpoint(ckpt)
 
 
-# --- item 6: one run per folder, a lock, an atomic final save ------------------------------------------------
+# --- item 6: one run per folder, a lock, an atomic final save -----------------------------------------------
 
 
 def test_rerun_into_a_run_is_refused_unless_resume_or_overwrite(stopped, synth, tmp_path):

@@ -251,8 +251,8 @@ def test_evaluate_saves_predictions_and_the_pages_show_them(synth, tmp_path, cap
     assert len(gifs) == 4
 
     push_dir = tmp_path / "push"
-    main(["push", "--model_path", str(run), "--repo_id", "u/tiny", "--dry-run", "--dry_run_dir", str(push_dir),
-          "--gifs", str(gifs[0]), str(gifs[1])])  # fmt: skip
+    main(["push", "--model_path", str(run), "--repo_id", "u/tiny", "--dry-run", "--dry_run_dir",
+          str(push_dir), "--gifs", str(gifs[0]), str(gifs[1])])  # fmt: skip
     card = (push_dir / "README.md").read_text()
     assert f"](media/{gifs[0].name})" in card and (push_dir / "media" / gifs[1].name).is_file()
 

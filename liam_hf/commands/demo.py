@@ -36,8 +36,8 @@ DEMO_MODEL: dict[str, Any] = {
     "adapter_hidden_size": 64,
     "max_position_embeddings": 512,
     "language_granularity": "sentence",
-    # every previous action token, not only a_{t-1} (docs/design.md 1.4's k = 0): the synthetic tasks' open / put /
-    # close sequences need more history than one action, and the k-gram baselines have it
+    # every previous action token, not only a_{t-1} (docs/design.md 1.4's k = 0): the synthetic tasks'
+    # open / put / close sequences need more history than one action, and the k-gram baselines have it
     "num_input_actions": 0,
 }
 

@@ -1,9 +1,10 @@
-"""ALFRED reader: raw ``json_2.1.0`` folders, Parquet shards or a Hub repo -> ``datasets`` rows (docs/design.md 4.1, 6).
+"""ALFRED reader: raw ``json_2.1.0`` folders, Parquet shards or a Hub repo -> ``datasets`` rows.
 
-One row per language annotation. Rows are self-contained for the semantic maps of docs/design.md 4.2: they
-carry the start pose, the object positions (pickupable objects from ``scene.object_poses`` and the openable
-receptacles of the layout) and the reachable floor positions of the layout, nothing else from the plan than
-the expert actions (and the objects they act on, the training targets).
+The formats are those of docs/design.md 4.1, 6. One row per language annotation. Rows are self-contained for
+the semantic maps of docs/design.md 4.2: they carry the start pose, the object positions (pickupable objects
+from ``scene.object_poses`` and the openable receptacles of the layout) and the reachable floor positions of
+the layout, nothing else from the plan than the expert actions (and the objects they act on, the training
+targets).
 
 Raw trials are read with generators (``Dataset.from_generator`` / ``IterableDataset.from_generator``)
 so memory stays flat whatever the split size.

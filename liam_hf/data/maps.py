@@ -332,7 +332,7 @@ def _load_array(path: Path) -> np.ndarray:
 def load_precomputed_maps(
     source: str | os.PathLike | np.ndarray | Sequence[np.ndarray], *, resolution: int = 60
 ) -> np.ndarray:
-    """Per-step maps in the authors' format (240 x 240 x C per step) -> float32 (T, C, resolution, resolution).
+    """Per-step maps in the authors' format (240 x 240 x C) -> float32 (T, C, resolution, resolution).
 
     ``source``: a folder of per-step files (sorted by name), one file holding (T, 240, 240, C), an array of
     that shape, or a list of (240, 240, C) arrays. Channels-first (C, 240, 240) steps are accepted too.

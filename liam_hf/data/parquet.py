@@ -1,6 +1,7 @@
-"""ALFRED -> Parquet shards with declared features, a dataset card, and streaming helpers (docs/design.md 4.3).
+"""ALFRED -> Parquet shards with declared features, a dataset card, and streaming helpers.
 
-Layout of a build (what ``load_alfred(out, split)`` and ``datasets.load_dataset(out)`` read)::
+The format is that of docs/design.md 4.3. Layout of a build (what ``load_alfred(out, split)`` and
+``datasets.load_dataset(out)`` read)::
 
     out/README.md                               dataset card; YAML ``configs`` name the splits' files
     out/build_report.json                       rows / trials / shards per split, skipped trials
@@ -235,14 +236,16 @@ Trials skipped as invalid: {skipped} (see `build_report.json`).
 
 ## Columns
 
-- `task_id`, `trial` (`<task>/<trial>` under the split folder), `split`, `annotation_index`, `task_type`, `floor_plan`
+- `task_id`, `trial` (`<task>/<trial>` under the split folder), `split`, `annotation_index`, `task_type`, \
+`floor_plan`
 - `goal` (task_desc), `instructions` (high_descs), both stripped
 - `actions`: discrete action names ending with `<<stop>>` (empty for the test splits)
 - `objects`: the object class of each step (receptacle first, class before the first `|`), null where none
 - `high_idx`: the subgoal of each step
 - `frames`: the first image of each low action plus the last image (E.T.), empty where no pixels exist
 - `start_pose` {{x, z, rotation, horizon}}, `object_positions` {{class, x, z}} (scene objects and openable
-  receptacles), `reachable_positions` {{x, z}} (the layout): the geometry `liam_hf.data.semantic_maps` rasterises.
+  receptacles), `reachable_positions` {{x, z}} (the layout): the geometry `liam_hf.data.semantic_maps` \
+rasterises.
 
 ## Shards
 

@@ -1,1 +1,1 @@
-"""Evaluation: teacher-forced metrics, action-history baselines, predictions, reports and closed-loop rollouts."""
+"""Evaluation: teacher-forced metrics, action-history baselines, predictions, reports and rollouts."""

@@ -274,6 +274,6 @@ def floor_plan_from_json(d: Mapping[str, Any]) -> FloorPlan:
     lamp_pos = tuple(d["lamp_pos"]) if d["lamp_pos"] is not None else None
     return FloorPlan(
         d["number"], d["room"], d["nx"], d["nz"], d["ox"], d["oz"], receptacles,
-        {(int(i), int(j)) for i, j in d["reachable"]}, list(d["object_classes"]), d["lamp_host"], d["lamp_id"],
-        lamp_pos, {k: tuple(v) for k, v in d["palette"].items()},
+        {(int(i), int(j)) for i, j in d["reachable"]}, list(d["object_classes"]), d["lamp_host"],
+        d["lamp_id"], lamp_pos, {k: tuple(v) for k, v in d["palette"].items()},
     )  # fmt: skip

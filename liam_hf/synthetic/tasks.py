@@ -221,8 +221,8 @@ class Expert:
         ep.slice(target)
         self.ann_steps.append(("slice", {"obj": obj_cls}))
         host = self.fp.recep(target.parent)
-        ep.subgoal("PutObject", ["knife", pddl_name(host.cls)],
-                   {"action": "PutObject", "objectId": knife.oid, "receptacleObjectId": host.oid})  # fmt: skip
+        put = {"action": "PutObject", "objectId": knife.oid, "receptacleObjectId": host.oid}
+        ep.subgoal("PutObject", ["knife", pddl_name(host.cls)], put)
         ep.put(host)
         self.ann_steps.append(("put", {"obj": "Knife", "recep": host.cls}))
         slice_id = ep.world.next_slice_id(target)
@@ -332,8 +332,8 @@ def _wash(x: Expert, s: Setup) -> None:
     t = ep.held
     assert t is not None
     faucet = sink.extra_ids["faucet"]
-    ep.subgoal("CleanObject", [pddl_name(s.obj_cls)],
-               {"action": "CleanObject", "cleanObjectId": t.oid, "objectId": faucet, "forceVisible": True})  # fmt: skip
+    clean = {"action": "CleanObject", "cleanObjectId": t.oid, "objectId": faucet, "forceVisible": True}
+    ep.subgoal("CleanObject", [pddl_name(s.obj_cls)], clean)
     ep.put(sink)
     fbox = faucet_box(ep.world, sink)
     extra = {"cleanObjectId": t.oid, "forceVisible": True}

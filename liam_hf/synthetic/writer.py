@@ -204,8 +204,9 @@ def _generate(out: Path, num_train: int, num_valid: int, seed: int, n_fp: int, n
     jobs += [("valid_unseen", a) for a in _assign(num_valid, arng, unseen_fps)]
     for split in ("train", "valid_seen", "valid_unseen"):
         (out / "json_2.1.0" / split).mkdir(parents=True)
+    seeds = trial_seed.spawn(len(jobs))
     tasks = [(out / "json_2.1.0" / split, n, fp, task_type, s, n_ann, render)
-             for n, ((split, (fp, task_type)), s) in enumerate(zip(jobs, trial_seed.spawn(len(jobs))))]  # fmt: skip
+             for n, ((split, (fp, task_type)), s) in enumerate(zip(jobs, seeds, strict=True))]  # fmt: skip
     if workers <= 1 or len(tasks) < 2:
         for task in tasks:
             _write_trial(*task)

@@ -1,1 +1,1 @@
-"""Training: `TrainConfig`, the accelerate loop of the three stages, checkpoints and the final model folder."""
+"""Training: `TrainConfig`, the accelerate loop of the three stages, checkpoints, the final model folder."""

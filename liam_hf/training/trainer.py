@@ -150,7 +150,7 @@ def check_rows(rows: Any, cfg: TrainConfig, where: str) -> None:
             )
 
 
-# --- the batch plan -------------------------------------------------------------------------------------------
+# --- the batch plan -----------------------------------------------------------------------------------------
 
 
 class BatchPlan:
@@ -240,7 +240,7 @@ def _stream_micro_batches(
         epoch += 1
 
 
-# --- schedule and losses -----------------------------------------------------------------------------------------
+# --- schedule and losses ------------------------------------------------------------------------------------
 
 
 def cosine_lambda(total_steps: int, warmup_steps: int, min_ratio: float):
@@ -262,7 +262,7 @@ def combine_losses(
     return weighted_loss(sums, counts, config)
 
 
-# --- the loop ---------------------------------------------------------------------------------------------------
+# --- the loop -----------------------------------------------------------------------------------------------
 
 
 def make_accelerator(cfg: TrainConfig) -> Any:

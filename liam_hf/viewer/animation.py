@@ -1,8 +1,8 @@
-"""Animated GIF (and MP4 where imageio's ffmpeg plugin is installed) of an episode, for slides and model cards.
+"""Animated GIF (and MP4 where imageio's ffmpeg plugin is installed) of an episode.
 
-Each animation frame shows the step's frame (or "no frame"), its map with the agent, and a caption with the
-step, the true action and, where predictions exist, the predicted one. The canvas is 464 x 272 pixels (both
-multiples of 16, as H.264 wants).
+For slides and model cards: each animation frame shows the step's frame (or "no frame"), its map with the
+agent, and a caption with the step, the true action and, where predictions exist, the predicted one. The
+canvas is 464 x 272 pixels (both multiples of 16, as H.264 wants).
 """
 
 from __future__ import annotations

@@ -41,7 +41,10 @@ def find_chromium() -> str | None:
 
 
 #: Run in a small Python before exec'ing Chromium: the pipe ends (>= 10) onto descriptors 3 and 4.
-_ON_3_AND_4 = "import os, sys; os.dup2(int(sys.argv[1]), 3); os.dup2(int(sys.argv[2]), 4); os.execv(sys.argv[3], sys.argv[3:])"
+_ON_3_AND_4 = (
+    "import os, sys; os.dup2(int(sys.argv[1]), 3); os.dup2(int(sys.argv[2]), 4); "
+    "os.execv(sys.argv[3], sys.argv[3:])"
+)
 
 
 def _high_pipe() -> tuple[int, int]:
@@ -157,7 +160,10 @@ class Chromium:
         """Navigate to a local file; seconds until the `ready` expression is true."""
         url = Path(path).resolve().as_uri()
         self.evaluate("window.__liamStale = true")  # marks the old document, so it is not taken as ready
-        check = f"(() => {{ try {{ return !window.__liamStale && !!({ready}); }} catch (e) {{ return false; }} }})()"
+        check = (
+            f"(() => {{ try {{ return !window.__liamStale && !!({ready}); }} "
+            "catch (e) { return false; } })()"
+        )
         start = time.perf_counter()
         self.send("Page.navigate", {"url": url})
         deadline = time.monotonic() + self.timeout

@@ -28,8 +28,10 @@ td, th { padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: left; }
 .controls { margin: 10px 0 4px; display: flex; gap: 8px; align-items: center; }
 #slider { width: 100%; max-width: 900px; }
 #strip { display: flex; height: 14px; max-width: 900px; border: 1px solid #ccc; cursor: pointer; }
-#strip span { flex: 1; } #strip .ok, .sw.ok { background: #8fd19e; } #strip .bad, .sw.bad { background: #e66; }
-#strip .objbad, .sw.objbad { background: #f0b050; } #strip .none, .sw.none { background: #ddd; } #strip .cur { outline: 2px solid #000; }
+#strip span { flex: 1; }
+#strip .ok, .sw.ok { background: #8fd19e; } #strip .bad, .sw.bad { background: #e66; }
+#strip .objbad, .sw.objbad { background: #f0b050; } #strip .none, .sw.none { background: #ddd; }
+#strip .cur { outline: 2px solid #000; }
 .legend span { margin-right: 10px; font-size: 12px; } tr.cur { background: #fff3b0; }
 """
 
@@ -51,8 +53,15 @@ JS = r"""
     for (let k = 0; k < bin.length; k++) src[k] = bin.charCodeAt(k);
     const out = new Uint8Array(size);
     let i = 0, o = 0;
-    const varint = () => { let v = 0, s = 1, b; do { b = src[i++]; v += (b & 127) * s; s *= 128; } while (b & 128); return v; };
-    while (i < src.length) { o += varint(); const len = varint(); out.set(src.subarray(i, i + len), o); i += len; o += len; }
+    const varint = () => {
+      let v = 0, s = 1, b;
+      do { b = src[i++]; v += (b & 127) * s; s *= 128; } while (b & 128);
+      return v;
+    };
+    while (i < src.length) {
+      o += varint(); const len = varint();
+      out.set(src.subarray(i, i + len), o); i += len; o += len;
+    }
     for (let k = S; k < size; k++) out[k] = (out[k] + out[k - S]) & 255;
     return out;
   }
@@ -96,15 +105,21 @@ JS = r"""
     subgoals.forEach((li) => li.classList.toggle('current', +li.dataset.subgoal === D.high_idx[step]));
     const failed = D.failures[String(step)];
     el('truelabel').textContent = D.action_label;
-    el('true').textContent = fmt(D.actions[step], D.objects[step]) + (failed ? ' (failed: ' + failed + ')' : '');
+    el('true').textContent =
+      fmt(D.actions[step], D.objects[step]) + (failed ? ' (failed: ' + failed + ')' : '');
     el('true').className = failed ? 'wrong' : '';
     const P = D.prediction, has = P && step < P.actions.length;
-    el('pred').textContent = has ? fmt(P.actions[step], P.objects[step]) : (P ? 'not predicted (past the cap)' : 'no predictions');
+    el('pred').textContent =
+      has ? fmt(P.actions[step], P.objects[step]) : (P ? 'not predicted (past the cap)' : 'no predictions');
     el('pred').className = has ? (P.actions[step] === D.actions[step] ? 'right' : 'wrong') : '';
     el('top3').innerHTML = has ? topList(P.action_top3[step]) : '';
-    el('progress').textContent = has ? (100 * P.progress[step]).toFixed(1) + '% (true ' + (100 * (step + 1) / n).toFixed(1) + '%)' : '-';
-    el('pose').textContent = 'heading ' + D.poses[step][2].toFixed(0) + ', horizon ' + D.poses[step][3].toFixed(0);
-    for (let k = 0; k < cells.length; k++) { cells[k].classList.toggle('cur', k === step); rows[k].classList.toggle('cur', k === step); }
+    el('progress').textContent = has ?
+      (100 * P.progress[step]).toFixed(1) + '% (true ' + (100 * (step + 1) / n).toFixed(1) + '%)' : '-';
+    el('pose').textContent =
+      'heading ' + D.poses[step][2].toFixed(0) + ', horizon ' + D.poses[step][3].toFixed(0);
+    for (let k = 0; k < cells.length; k++) {
+      cells[k].classList.toggle('cur', k === step); rows[k].classList.toggle('cur', k === step);
+    }
   }
 
   function play() {
@@ -116,7 +131,8 @@ JS = r"""
 
   slider.max = n - 1;
   slider.addEventListener('input', () => show(+slider.value));
-  el('prev').onclick = () => show(step - 1); el('next').onclick = () => show(step + 1); el('play').onclick = play;
+  el('prev').onclick = () => show(step - 1); el('next').onclick = () => show(step + 1);
+  el('play').onclick = play;
   el('strip').addEventListener('click', (e) => { if (e.target.dataset.step) show(+e.target.dataset.step); });
   boxes.forEach((b) => b.addEventListener('change', () => drawMap(step)));
   document.addEventListener('keydown', (e) => {
@@ -134,7 +150,8 @@ JS = r"""
 
 EPISODE_PAGE = Template("""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
-<meta http-equiv="Content-Security-Policy" content="default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'">
+<meta http-equiv="Content-Security-Policy"
+  content="default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'">
 <title>$title</title><style>$css</style></head>
 <body data-step="0">
 <p><a href="index.html">all episodes</a></p>
@@ -151,7 +168,8 @@ EPISODE_PAGE = Template("""<!DOCTYPE html>
 <span>(keys: left / right, space plays)</span></div>
 <input type="range" id="slider" min="0" max="$last" value="0" step="1" aria-label="step">
 <div id="strip" title="prediction vs truth per step">$strip</div>
-<div class="legend"><span><i class="sw ok"></i> predicted = true (rollout: action done)</span><span><i class="sw bad"></i> action differs (rollout: action failed)</span>
+<div class="legend"><span><i class="sw ok"></i> predicted = true (rollout: action done)</span>
+<span><i class="sw bad"></i> action differs (rollout: action failed)</span>
 <span><i class="sw objbad"></i> object differs</span><span><i class="sw none"></i> no prediction</span></div>
 <div class="panels"><div class="panel"><table>
 <tr><th id="truelabel">true action</th><td id="true"></td></tr>
