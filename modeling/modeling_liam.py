@@ -849,7 +849,7 @@ def eval_mode(module: nn.Module) -> Iterator[None]:
     try:
         yield
     finally:
-        for m, mode in zip(modules, modes):
+        for m, mode in zip(modules, modes, strict=True):
             m.training = mode
 
 

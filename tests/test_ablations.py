@@ -35,7 +35,8 @@ def test_every_row_gets_another_rows_instructions_and_keeps_the_rest() -> None:
     swapped = swap_instructions(rows)
     assert [r["goal"] for r in swapped] == ["goal 1", "goal 2", "goal 0"]
     assert [r["instructions"] for r in swapped] == [["step 1"], ["step 2"], ["step 0"]]
-    assert all(s["actions"] == r["actions"] and s["frames"] == r["frames"] for s, r in zip(swapped, rows))
+    pairs = zip(swapped, rows, strict=True)
+    assert all(s["actions"] == r["actions"] and s["frames"] == r["frames"] for s, r in pairs)
     assert rows[0]["goal"] == "goal 0"  # the input is not changed
     with pytest.raises(ValueError, match="at least 2 episodes, got 1"):
         swap_instructions(rows[:1])
@@ -44,7 +45,7 @@ def test_every_row_gets_another_rows_instructions_and_keeps_the_rest() -> None:
 def test_blanked_frames_are_black_of_the_same_size_and_count() -> None:
     rows = _rows(2)
     blanked = blank_frames(rows)
-    for b, r in zip(blanked, rows):
+    for b, r in zip(blanked, rows, strict=True):
         assert len(b["frames"]) == len(r["frames"]) and b["goal"] == r["goal"]
         image = Image.open(io.BytesIO(b["frames"][0]["bytes"]))
         assert image.size == (6, 4) and not np.asarray(image).any()

@@ -56,7 +56,7 @@ def test_teacher_forced_agent_reproduces_the_full_forward_at_every_step(model, p
     full = full_forward(model, processor, frames, maps, EPISODE_ACTIONS)
     agent = LiamAgent(model, processor)
     agent.reset(INSTRUCTION)
-    for t, (frame, semantic_map) in enumerate(zip(frames, maps)):
+    for t, (frame, semantic_map) in enumerate(zip(frames, maps, strict=True)):
         step = agent.act(frame, semantic_map, previous_action=EPISODE_ACTIONS[t - 1] if t else None)
         assert isinstance(step, AgentStep) and step.step == t and step.action_logits.shape == (14,)
         assert (step.action_logits - full[t]).abs().max().item() <= 1e-4
@@ -72,7 +72,7 @@ def test_agent_feeds_back_its_own_previous_action(model, processor):
     agent = LiamAgent(model, processor)
     agent.reset(INSTRUCTION[0])
     taken, logits = [], []
-    for frame, semantic_map in zip(frames, maps):
+    for frame, semantic_map in zip(frames, maps, strict=True):
         step = agent.act(frame, semantic_map)
         taken.append(step.action)
         logits.append(step.action_logits)
@@ -95,7 +95,7 @@ def test_reset_starts_a_fresh_episode(model, processor):
     runs = []
     for _ in range(2):
         agent.reset(INSTRUCTION)
-        runs.append(torch.stack([agent.act(f, m).action_logits for f, m in zip(frames, maps)]))
+        runs.append(torch.stack([agent.act(f, m).action_logits for f, m in zip(frames, maps, strict=True)]))
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     assert agent.step == 3
 
@@ -208,7 +208,7 @@ def test_batched_teacher_forcing_and_keep_drop_finished_episodes(model, processo
         decisions = agent.act_batch(
             [episodes[i][0][t] for i in running], [episodes[i][1][t] for i in running], previous
         )
-        for i, d in zip(running, decisions):
+        for i, d in zip(running, decisions, strict=True):
             got[i].append(d.action_logits)
     assert agent.batch_size == 2 and len(got[1]) == 3
     for i in range(3):
@@ -280,7 +280,7 @@ def test_sampling_is_seeded_and_a_cold_temperature_is_greedy(model, processor):
     def run(**kwargs) -> list[str]:
         agent = LiamAgent(model, processor, **kwargs)
         agent.reset(INSTRUCTION)
-        return [agent.act(f, m).action for f, m in zip(frames, maps)]
+        return [agent.act(f, m).action for f, m in zip(frames, maps, strict=True)]
 
     greedy = run()
     assert run(do_sample=True, temperature=1e-4, seed=0) == greedy
@@ -317,7 +317,7 @@ def test_agent_runs_without_dropout_in_a_model_left_in_train_mode(processor):
     runs = []
     for _ in range(2):
         agent.reset(INSTRUCTION)
-        runs.append(torch.stack([agent.act(f, m).action_logits for f, m in zip(frames, maps)]))
+        runs.append(torch.stack([agent.act(f, m).action_logits for f, m in zip(frames, maps, strict=True)]))
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     model.eval()
     expected, _ = full_forward_of(

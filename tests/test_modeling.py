@@ -157,7 +157,7 @@ def test_step_t_ignores_later_steps_and_its_own_action(num_input_actions):
         changed["maps"][:, t + 1 :] = torch.rand_like(changed["maps"][:, t + 1 :])
         changed["action_ids"][:, t:] = (changed["action_ids"][:, t:] + 1) % 12  # a_t and later
         new = outputs(model, **changed)
-        for a, b in zip(ref, new):
+        for a, b in zip(ref, new, strict=True):
             torch.testing.assert_close(a[:, : t + 1], b[:, : t + 1], rtol=0, atol=ATOL)
     # and step t does depend on a_{t-1}, frame t and map t
     for key, t in (("action_ids", 2), ("pixel_values", 3), ("maps", 3)):
@@ -188,7 +188,7 @@ def test_padding_in_the_batch_changes_nothing(model):
         batch[key][1, :4] = short_ep[key][0]
     joint = outputs(model, **batch)
     alone_long, alone_short = outputs(model, **long_ep), outputs(model, **short_ep)
-    for j, a, b in zip(joint, alone_long, alone_short):
+    for j, a, b in zip(joint, alone_long, alone_short, strict=True):
         torch.testing.assert_close(j[0], a[0], rtol=0, atol=ATOL)
         torch.testing.assert_close(j[1, :4], b[0], rtol=0, atol=ATOL)
 
@@ -211,7 +211,7 @@ def test_cached_steps_equal_the_full_forward(model):
                 past_key_values=cache,
             )
             cache = out.past_key_values
-            for a, b in zip(full, (out.action_logits, out.object_logits, out.progress)):
+            for a, b in zip(full, (out.action_logits, out.object_logits, out.progress), strict=True):
                 torch.testing.assert_close(b[:, 0], a[:, t], rtol=0, atol=1e-4)
         assert cache.num_steps == 7
         # a prefix of 3 steps through action_ids (a_2 kept pending), then 4 steps in one call
@@ -242,7 +242,7 @@ def test_save_load_gives_identical_outputs_text_path_included(model, tmp_path):
     ep = episode(batch=2, steps=4, seed=6)
     model.save_pretrained(tmp_path)
     loaded = LiamForActionPrediction.from_pretrained(tmp_path).eval()
-    for a, b in zip(outputs(model, **ep), outputs(loaded, **ep)):
+    for a, b in zip(outputs(model, **ep), outputs(loaded, **ep), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     ids = ep["input_ids"][0]
     with torch.no_grad():
@@ -285,7 +285,7 @@ def test_ids_and_pixels_equal_precomputed_features(granularity):
         "action_ids": ep["action_ids"],
         "maps": ep["maps"],
     }
-    for a, b in zip(outputs(model, **ep), outputs(model, **precomputed)):
+    for a, b in zip(outputs(model, **ep), outputs(model, **precomputed), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
 
 
@@ -557,5 +557,5 @@ def test_open_clip_backbones_survive_save_and_load(name, tmp_path):
     }
     model.save_pretrained(tmp_path)
     loaded = LiamForActionPrediction.from_pretrained(tmp_path).eval()
-    for a, b in zip(outputs(model, **inputs), outputs(loaded, **inputs)):
+    for a, b in zip(outputs(model, **inputs), outputs(loaded, **inputs), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)

@@ -201,7 +201,7 @@ def test_images_are_clip_preprocessed(name, pretrained, size, resample):
     frames = [_frame(300, 300, 0), _frame(300, 400, 1), _frame(420, 300, 2)]
     pixels = proc.preprocess_images([frames[0], Image.fromarray(frames[1]), frames[2]])
     assert pixels.shape == (3, 3, size, size) and pixels.dtype == torch.float32
-    for frame, got in zip(frames, pixels):
+    for frame, got in zip(frames, pixels, strict=True):
         ref = _reference_preprocess(frame, size, proc.image_mean, proc.image_std, resample)
         np.testing.assert_allclose(got.numpy(), ref, atol=1e-5)
     if pretrained:  # MobileCLIP's tag uses no normalisation

@@ -114,7 +114,7 @@ def make_trials(n: int = 5) -> list[Trial]:
     trials = []
     for i in range(n):
         task_type, actions, objects = EXPERTS[i % len(EXPERTS)]
-        goals = [(a, o) for a, o in zip(actions, objects) if a in INTERACTION_ACTIONS]
+        goals = [(a, o) for a, o in zip(actions, objects, strict=True) if a in INTERACTION_ACTIONS]
         env_trial = {"goal": f"Task number {i}.", "steps": ["Go.", "Do it."] * (1 + i % 2), "goals": goals}
         trials.append(
             Trial(
@@ -166,7 +166,7 @@ def test_expert_replay_succeeds_with_expert_path_lengths():
     records = run_policy(ExpertPolicy(), trials, LineEnv, num_envs=2, progress_bar=False)
     m = success_metrics(records)
     assert m["success_rate"] == 1.0 and m["goal_condition_rate"] == 1.0 and m["plw_success_rate"] == 1.0
-    for r, t in zip(records, trials):
+    for r, t in zip(records, trials, strict=True):
         assert r.trial_id == t.trial_id and r.actions == list(t.expert_actions) and r.end == "stop"
         assert r.path_length == r.expert_length == len(t.expert_actions) - 1
 
@@ -236,7 +236,9 @@ def tiny_liam():
 def test_liam_policy_batched_equals_one_episode_at_a_time(tiny_liam):
     model, processor = tiny_liam
     trials = make_trials(4)
-    env = lambda: LineEnv(max_steps=8)
+    def env() -> LineEnv:
+        return LineEnv(max_steps=8)
+
     one = run_policy(LiamPolicy(LiamAgent(model, processor)), trials, env, num_envs=1, progress_bar=False)
     batched = run_policy(LiamPolicy(LiamAgent(model, processor)), trials, env, num_envs=3, progress_bar=False)
     assert [r.to_json() for r in one] == [r.to_json() for r in batched]
@@ -253,7 +255,7 @@ def test_an_episode_ends_when_the_policy_has_no_steps_left(tiny_liam):
 
     agent = LiamAgent(model, processor)
     records = run_policy(Walker(agent), make_trials(3), LineEnv, num_envs=3, progress_bar=False)
-    for r, trial in zip(records, make_trials(3)):
+    for r, trial in zip(records, make_trials(3), strict=True):
         agent.reset([trial.env_trial["goal"], *trial.env_trial["steps"]])
         assert r.end == "model_context" and r.path_length == agent.steps_left()[0]
     assert len({r.path_length for r in records}) > 1  # instructions of different lengths, different budgets

@@ -292,7 +292,8 @@ def test_loads_through_the_reader_with_one_frame_per_step(synth: Path) -> None:
             assert row["actions"][-1] == "<<stop>>"
             assert len(row["frames"]) == len(row["actions"]) == len(row["objects"])
             assert row["goal"] and row["instructions"]
-            acted = {o for a, o in zip(row["actions"], row["objects"]) if a in INTERACTION_ACTIONS}
+            steps = zip(row["actions"], row["objects"], strict=True)
+            acted = {o for a, o in steps if a in INTERACTION_ACTIONS}
             assert None not in acted
     maps = pytest.importorskip("liam_hf.data.maps", reason="the map code (liam_hf/data/maps.py) is missing")
     row = ds[0]

@@ -214,7 +214,7 @@ def test_evaluate_saves_predictions_and_the_pages_show_them(synth, tmp_path, cap
     records = saved["episodes"]
     assert len(records) == 4 and saved["split"] == "valid_seen" and saved["max_frames"] == 12
     # the saved predictions are the ones the metrics counted
-    steps = [(p, t) for r in records for p, t in zip(r["actions"], r["true_actions"])]
+    steps = [(p, t) for r in records for p, t in zip(r["actions"], r["true_actions"], strict=True)]
     assert sum(p == t for p, t in steps) / len(steps) == pytest.approx(results["valid_seen"]["accuracy"])
     assert all(
         len(r["action_top3"][0]) == 3 and 0 <= min(r["progress"]) <= max(r["progress"]) <= 1 for r in records

@@ -87,14 +87,16 @@ class EpisodeCollator:
             kwargs["instructions"] = [instruction_of(r) for r in rows]
         have_actions = all(len(r["actions"]) for r in rows)
         if have_actions:
-            kwargs["actions"] = [list(r["actions"][:n]) for r, n in zip(rows, lengths)]
+            kwargs["actions"] = [list(r["actions"][:n]) for r, n in zip(rows, lengths, strict=True)]
             if self.with_labels:
-                kwargs["objects"] = [list(r["objects"][:n]) for r, n in zip(rows, lengths)]
+                kwargs["objects"] = [list(r["objects"][:n]) for r, n in zip(rows, lengths, strict=True)]
         use_cached_images = self.features is not None and self.use_images
         if self.use_images and not use_cached_images:
-            kwargs["frames"] = [[decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths)]
+            kwargs["frames"] = [
+                [decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths, strict=True)
+            ]
         if self.use_map:
-            kwargs["maps"] = [self.maps_of(r, n) for r, n in zip(rows, lengths)]
+            kwargs["maps"] = [self.maps_of(r, n) for r, n in zip(rows, lengths, strict=True)]
         if not have_actions and "frames" not in kwargs and "maps" not in kwargs:
             raise ValueError("episodes without actions need frames or maps to know their length")
         batch = dict(self.processor(**kwargs))
@@ -139,7 +141,7 @@ class PairCollator:
 def pair_index(rows: Any, max_frames: int | None = None) -> list[tuple[int, int]]:
     """(row, t) for every consecutive frame pair with a real action between them (stop and pad excluded)."""
     out = []
-    for i, (actions, nframes) in enumerate(zip(rows["actions"], rows["num_frames"])):
+    for i, (actions, nframes) in enumerate(zip(rows["actions"], rows["num_frames"], strict=True)):
         n = min(len(actions), nframes)
         if max_frames:
             n = min(n, max_frames)

@@ -135,7 +135,9 @@ def verify_shard(path: str | os.PathLike, digests: Sequence[Sequence[bytes]]) ->
             ]
             want = list(digests[row]) if row < len(digests) else []
             if got != want:
-                k = next((k for k, (a, b) in enumerate(zip(got, want)) if a != b), min(len(got), len(want)))
+                # the first differing frame; lists of other lengths differ at the end of the shorter
+                pairs = enumerate(zip(got, want, strict=False))
+                k = next((k for k, (a, b) in pairs if a != b), min(len(got), len(want)))
                 what = "has no bytes" if k < len(got) and got[k] is None else "differs from the source frame"
                 raise AlfredFormatError(
                     path,

@@ -275,7 +275,7 @@ class TextLookup:
         new = [u for u in dict.fromkeys(units) if u not in self._unit_index]
         if new:
             ids = np.asarray(self.processor.tokenize_units(new))
-            for unit, ids_row in zip(new, ids):
+            for unit, ids_row in zip(new, ids, strict=True):
                 key = row_key(ids_row)
                 if key not in self.store.index:
                     raise KeyError(

@@ -86,7 +86,7 @@ class BatchPolicy:
 
     def start(self, trials: Sequence[Trial], observations: Sequence[Mapping[str, Any]]) -> None:
         """Begin a batch of episodes (one trial and first observation each)."""
-        self.state = [self._start_one(t, o) for t, o in zip(trials, observations)]
+        self.state = [self._start_one(t, o) for t, o in zip(trials, observations, strict=True)]
 
     def _start_one(self, trial: Trial, observation: Mapping[str, Any]) -> Any:
         return None
@@ -175,10 +175,10 @@ class HistoryPolicy(BatchPolicy):
         """Fit the n-gram on train action sequences and count the object class of every interaction."""
         counts: dict[str, Counter] = defaultdict(Counter)
         overall: Counter = Counter()
-        for e, (seq, objs) in enumerate(zip(actions, objects)):
+        for e, (seq, objs) in enumerate(zip(actions, objects, strict=True)):
             if len(seq) != len(objs):
                 raise ValueError(f"train episode {e}: {len(seq)} actions but {len(objs)} objects")
-            for t, (a, o) in enumerate(zip(seq, objs)):
+            for t, (a, o) in enumerate(zip(seq, objs, strict=True)):
                 name = ACTIONS[action_id(a, f"train episode {e} step {t}")]
                 if name in INTERACTION_ACTIONS and o:
                     counts[name][o] += 1

@@ -63,7 +63,10 @@ def predictions_path(output_dir: str | os.PathLike, split: str) -> Path:
 def _top_k(probs: torch.Tensor, names: Sequence[str]) -> list[list[list[Any]]]:
     """(n, C) probabilities -> per step the TOP_K [name, probability] pairs, best first."""
     values, idx = probs.topk(min(TOP_K, probs.shape[-1]), dim=-1)
-    return [[[names[int(i)], round(float(v), 4)] for v, i in zip(vs, ix)] for vs, ix in zip(values, idx)]
+    return [
+        [[names[int(i)], round(float(v), 4)] for v, i in zip(vs, ix, strict=True)]
+        for vs, ix in zip(values, idx, strict=True)
+    ]
 
 
 def episode_records(

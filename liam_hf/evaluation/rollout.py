@@ -173,7 +173,10 @@ def _run_batch(
         EpisodeRecord(t.trial_id, t.task_id, t.task_type, t.split, policy.name, t.expert_length)
         for t in trials
     ]
-    observations = [env.reset(seed=seed, options={"trial": t.env_trial})[0] for env, t in zip(envs, trials)]
+    # the last batch may be smaller than the pool of environments: its trials take the first ones
+    observations = [
+        env.reset(seed=seed, options={"trial": t.env_trial})[0] for env, t in zip(envs, trials, strict=False)
+    ]
     policy.start(trials, observations)
     running = list(range(len(trials)))
     step = 0
@@ -192,7 +195,7 @@ def _run_batch(
                 break
         decisions = policy.act([observations[i] for i in running])
         keep = []
-        for p, (i, decision) in enumerate(zip(running, decisions)):
+        for p, (i, decision) in enumerate(zip(running, decisions, strict=True)):
             result = envs[i].step({"action": decision.action, "object": decision.object})
             observations[i] = result[0]
             if _apply(records[i], decision, step, result, getattr(envs[i], "max_failures", MAX_FAILURES)):
@@ -403,7 +406,7 @@ def rollout(cfg: RolloutConfig) -> dict[str, Any]:
     def make_env() -> SyntheticAlfredEnv:
         return SyntheticAlfredEnv(map_object_classes=classes)
 
-    for split, split_trials in trials.items():  # a trial the environment cannot play fails here, not later
+    for split_trials in trials.values():  # a trial the environment cannot play fails here, not later
         make_env().reset(options={"trial": split_trials[0].env_trial})
     records: dict[str, dict[str, list[EpisodeRecord]]] = {}
     for policy in _policies(cfg, model, processor):

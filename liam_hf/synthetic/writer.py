@@ -250,7 +250,7 @@ def _write_trial(split_dir: Path, n: int, fp: FloorPlan, task_type: str, seed: n
     (folder / "raw_images").mkdir(parents=True)
     (folder / "traj_data.json").write_text(json.dumps(data, indent=2, sort_keys=True))
     if render:
-        for im, frame in zip(trial.episode.images, trial.episode.frames):
+        for im, frame in zip(trial.episode.images, trial.episode.frames, strict=True):
             (folder / "raw_images" / im["image_name"]).write_bytes(frame)
 
 

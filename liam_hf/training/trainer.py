@@ -138,7 +138,7 @@ def check_rows(rows: Any, cfg: TrainConfig, where: str) -> None:
     if needs_frames:
         if num_frames is None:
             num_frames = frame_counts(rows)
-        short = sum(1 for n, a in zip(num_frames, actions) if n < len(a))
+        short = sum(1 for n, a in zip(num_frames, actions, strict=True) if n < len(a))
         if short:
             hint = (
                 " set model.use_images=false to train without pixels"
@@ -773,7 +773,7 @@ def _global_counts(
     names = sorted(totals)
     counts = torch.stack([torch.as_tensor(totals[n], device=accelerator.device) for n in names]).float()
     counts = accelerator.reduce(counts, reduction="sum")
-    return dict(zip(names, counts))
+    return dict(zip(names, counts, strict=True))
 
 
 def run_from_env() -> None:

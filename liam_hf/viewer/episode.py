@@ -73,7 +73,8 @@ class ViewEpisode:
         if self.prediction is None or not self.prediction.actions:
             return None
         pred = self.prediction.actions
-        return sum(p == t for p, t in zip(pred, self.actions)) / len(pred)
+        # predictions may stop at a cap (max_frames) before the episode ends: only the predicted steps count
+        return sum(p == t for p, t in zip(pred, self.actions, strict=False)) / len(pred)
 
 
 def episode_key(split: str, trial: str, annotation_index: int) -> str:

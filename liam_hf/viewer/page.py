@@ -95,7 +95,7 @@ def _payload(ep: ViewEpisode, frame_size: int, jpeg_quality: int, fps: float) ->
 def _step_rows(ep: ViewEpisode) -> str:
     pred = ep.prediction
     out = []
-    for t, (action, obj) in enumerate(zip(ep.actions, ep.objects)):
+    for t, (action, obj) in enumerate(zip(ep.actions, ep.objects, strict=True)):
         has = pred is not None and t < len(pred.actions)
         p_action, p_object = (pred.actions[t], pred.objects[t]) if has else ("", "")
         p_top = f"{100 * pred.action_top3[t][0][1]:.1f}%" if has else ""

@@ -89,7 +89,8 @@ def prediction_episodes(
     wanted = {(r["trial"], int(r["annotation_index"])): r for r in records}
     classes = tuple(doc.get("map_object_classes") or ()) if object_classes is None else tuple(object_classes)
     rows = load_alfred(source, doc["split"], annotations=doc.get("annotations", "all"))
-    index = {(t, int(a)): i for i, (t, a) in enumerate(zip(rows["trial"], rows["annotation_index"]))}
+    keys = zip(rows["trial"], rows["annotation_index"], strict=True)
+    index = {(t, int(a)): i for i, (t, a) in enumerate(keys)}
     missing = [k for k in wanted if k not in index]
     if missing:
         raise PredictionsFormatError(
