@@ -21,6 +21,7 @@ from liam_hf.data.parquet import DEFAULT_NUM_SHARDS, build_alfred_parquet
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line of this script (`argv` defaults to sys.argv)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--alfred-root", required=True, help="raw ALFRED folder (holding json_2.1.0/) or json_2.1.0 itself"
@@ -49,6 +50,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Build the Parquet shards and print the build report; returns the exit status."""
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     report = build_alfred_parquet(

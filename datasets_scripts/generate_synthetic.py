@@ -20,6 +20,7 @@ from liam_hf.synthetic import generate_synthetic_alfred
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line of this script (`argv` defaults to sys.argv)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output root (gets json_2.1.0/ and layouts/)")
     p.add_argument("--num-train", type=int, default=160, help="train trials (default %(default)s)")
@@ -44,6 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Write the synthetic mini-ALFRED and print where and how long it took; returns the exit status."""
     args = parse_args(argv)
     start = time.perf_counter()
     try:

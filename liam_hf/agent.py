@@ -86,6 +86,7 @@ class LiamAgent:
 
     @property
     def device(self) -> torch.device:
+        """The device of the model's parameters, where the agent's inputs go."""
         return next(self.model.parameters()).device
 
     @property

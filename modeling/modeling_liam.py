@@ -345,6 +345,7 @@ class LiamCache:
 
     @property
     def batch_size(self) -> int:
+        """Number of episodes in the cache (0 when empty)."""
         return 0 if self.token_type is None else self.token_type.shape[0]
 
     def get_seq_length(self) -> int:
@@ -887,6 +888,7 @@ class LiamEpisodes:
 
     @property
     def batch_size(self) -> int:
+        """Number of episodes in the batch."""
         return self.cache.batch_size
 
     @property
@@ -1110,12 +1112,15 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         return self
 
     def get_input_embeddings(self) -> nn.Module:
+        """The action embedding (the model's input vocabulary)."""
         return self.action_embeddings
 
     def set_input_embeddings(self, value: nn.Module) -> None:
+        """Replace the action embedding."""
         self.action_embeddings = value
 
     def get_output_embeddings(self) -> nn.Module:
+        """The action decoder, tied to the action embedding."""
         return self.action_decoder
 
     @classmethod

@@ -184,6 +184,7 @@ def cpu_model() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Train and evaluate the chosen rows and seeds, writing their results; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data_source", required=True, help="ALFRED folder (json_2.1.0 + layouts)")
     parser.add_argument("--rows", nargs="+", choices=sorted(ROWS), default=list(ROWS))

@@ -25,6 +25,7 @@ from alfred_no_pixels import CONFIGS, REPO, cpu_model
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Encode the text units of the chosen splits into a fresh text cache and write its timings; returns 0."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data_source", required=True)
     parser.add_argument("--config", default=str(CONFIGS / "alfred_lang_actions.yaml"))

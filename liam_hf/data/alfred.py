@@ -91,6 +91,7 @@ class SkipReport:
     unknown_objects: dict[str, int] = field(default_factory=dict)
 
     def to_json(self) -> str:
+        """The report as indented JSON with sorted keys."""
         return json.dumps(asdict(self), indent=2, sort_keys=True)
 
     @classmethod

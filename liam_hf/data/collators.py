@@ -81,6 +81,7 @@ class EpisodeCollator:
         return np.asarray(semantic_maps(row, object_classes=self.map_object_classes)[:n], dtype=np.float32)
 
     def __call__(self, rows: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+        """Collate rows into the processor's model inputs, each cut to its first `max_frames` steps."""
         lengths = [episode_length(r, self.max_frames) for r in rows]
         kwargs: dict[str, Any] = {"return_tensors": "pt"}
         if self.features is None or not self.text_features:
@@ -119,6 +120,7 @@ class PairCollator:
         self.processor = processor
 
     def __call__(self, samples: list[tuple[dict[str, Any], int]]) -> dict[str, torch.Tensor]:
+        """Collate (row, t) samples into the frame pairs (t, t + 1) and the action taken between them."""
         frames = [[decode_frame(r["frames"][t]), decode_frame(r["frames"][t + 1])] for r, t in samples]
         pixel_values = self.processor.preprocess_images([f for pair in frames for f in pair])
         if not isinstance(pixel_values, torch.Tensor):

@@ -340,6 +340,7 @@ class FeatureLookup:
 
     @staticmethod
     def key(row: Mapping[str, Any]) -> tuple[str, str, int]:
+        """The key of a row in the cache: (split, trial, annotation_index)."""
         return (row.get("split") or "", row.get("trial") or row["task_id"], int(row["annotation_index"]))
 
     def uncovered(self, rows: Iterable[Mapping[str, Any]]) -> list[tuple[str, str, int]]:
@@ -362,6 +363,7 @@ class FeatureLookup:
         return len(self.index)
 
     def __call__(self, row: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """The cached features of `row` as float32 arrays; KeyError naming the key when it is not cached."""
         key = self.key(row)
         if key not in self.index:
             raise KeyError(f"no cached features for {key} (split, trial, annotation_index)")

@@ -81,6 +81,7 @@ class ShardWriter:
         self.digests: list[list[bytes]] = []  # sha256 of each written row's frames, in order
 
     def write(self, row: dict[str, Any]) -> None:
+        """Encode `row` (frames as stored bytes) into the current row group, flushed when it is full."""
         encoded = self.features.encode_example({**row, "frames": []})
         encoded["frames"] = [_frame_cell(f, self.path) for f in row["frames"]]
         self.digests.append([hashlib.sha256(f["bytes"]).digest() for f in encoded["frames"]])
@@ -90,6 +91,7 @@ class ShardWriter:
             self.flush()
 
     def flush(self) -> None:
+        """Write the buffered rows as one row group."""
         if self._buffer:
             table = pa.Table.from_pylist(self._buffer, schema=self.schema)
             self._writer.write_table(table, row_group_size=len(self._buffer))
@@ -97,6 +99,7 @@ class ShardWriter:
             self._buffer, self._buffer_bytes = [], 0
 
     def close(self) -> None:
+        """Flush the buffered rows and close the Parquet file."""
         self.flush()
         self._writer.close()
 

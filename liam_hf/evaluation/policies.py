@@ -113,6 +113,7 @@ class ExpertPolicy(BatchPolicy):
         return [0, trial]
 
     def act(self, observations: Sequence[Mapping[str, Any]]) -> list[Decision]:
+        """The expert's next recorded action (and object) of every episode."""
         out = []
         for entry in self.state:
             t, trial = entry
@@ -143,6 +144,7 @@ class RandomPolicy(BatchPolicy):
         return np.random.default_rng(key)
 
     def act(self, observations: Sequence[Mapping[str, Any]]) -> list[Decision]:
+        """A uniform action of every episode, with a uniform object class for an interaction."""
         out = []
         for rng in self.state:
             action = ACTIONS[int(rng.integers(NUM_REAL_ACTIONS))]
@@ -197,6 +199,7 @@ class HistoryPolicy(BatchPolicy):
         return []
 
     def act(self, observations: Sequence[Mapping[str, Any]]) -> list[Decision]:
+        """The baseline's next action of every episode (fed its own history) with that action's object."""
         out = []
         for history in self.state:
             chosen = self.baseline.predict_next(history)
@@ -222,18 +225,22 @@ class LiamPolicy(BatchPolicy):
         self._use_images, self._use_map = bool(config.use_images), bool(config.use_map)
 
     def start(self, trials: Sequence[Trial], observations: Sequence[Mapping[str, Any]]) -> None:
+        """Start the agent on the instruction of every episode."""
         self.agent.reset_batch([instruction_of(o) for o in observations])
 
     def act(self, observations: Sequence[Mapping[str, Any]]) -> list[Decision]:
+        """The agent's action and object of every episode, from the frame and map the model reads."""
         frames = [o[OBS_FRAME] for o in observations] if self._use_images else None
         maps = [o[OBS_MAP] for o in observations] if self._use_map else None
         steps = self.agent.act_batch(frames, maps)
         return [Decision(s.action, s.object if s.action in INTERACTION_ACTIONS else None) for s in steps]
 
     def keep(self, positions: Sequence[int]) -> None:
+        """Keep only the episodes at `positions` (finished ones are dropped)."""
         self.agent.keep(positions)
 
     def steps_left(self) -> list[int]:
+        """Steps each episode can still take within the model's max_position_embeddings."""
         return self.agent.steps_left()
 
 

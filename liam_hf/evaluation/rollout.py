@@ -86,6 +86,7 @@ class EpisodeRecord:
 
     @property
     def goal_condition_rate(self) -> float:
+        """Goal conditions met at the end, as a fraction of the trial's total (0 without conditions)."""
         return self.goal_conditions_met / self.goal_conditions_total if self.goal_conditions_total else 0.0
 
     @property
@@ -94,6 +95,7 @@ class EpisodeRecord:
         return self.expert_length / max(self.expert_length, self.path_length, 1)
 
     def to_json(self) -> dict[str, Any]:
+        """The record as JSON-ready values, with its path length."""
         out = asdict(self)
         out["path_length"] = self.path_length
         return out

@@ -41,6 +41,7 @@ class Episode:
 
     @property
     def held(self) -> Thing | None:
+        """The thing the agent holds, or None."""
         return self.world.held
 
     def _frame(self) -> None:
@@ -127,21 +128,25 @@ class Episode:
             raise Retry(f"{cls} resolves to {inst.oid}, not {oid}")
 
     def open(self, rec: Receptacle) -> None:
+        """Record OpenObject on `rec` and open it."""
         self.check_resolves(rec.cls, rec.oid)
         self.act("OpenObject", recep_box(self.world, rec), objectId=rec.oid)
         self.world.open(rec)
 
     def close(self, rec: Receptacle) -> None:
+        """Record CloseObject on `rec` and close it."""
         self.check_resolves(rec.cls, rec.oid)
         self.act("CloseObject", recep_box(self.world, rec), objectId=rec.oid)
         self.world.close(rec)
 
     def pickup(self, t: Thing, slice_id: str | None = None) -> None:
+        """Record PickupObject of `t` (or of its slice `slice_id`) and pick it up."""
         self.check_resolves(t.cls, t.oid)
         self.act("PickupObject", thing_box(self.world, t), objectId=slice_id or t.oid)
         self.world.pickup(t, slice_id)
 
     def put(self, rec: Receptacle) -> None:
+        """Record PutObject of the held thing into `rec` and put it there."""
         t = self.world.check_put(rec)
         self.check_resolves(rec.cls, rec.oid)
         api = {"forceAction": True, "objectId": t.oid, "placeStationary": True, "receptacleObjectId": rec.oid}
@@ -149,11 +154,13 @@ class Episode:
         self.world.put(rec)
 
     def slice(self, t: Thing) -> None:
+        """Record SliceObject of `t` and slice it."""
         self.check_resolves(t.cls, t.oid)
         self.act("SliceObject", thing_box(self.world, t), objectId=t.oid)
         self.world.slice(t)
 
     def toggle(self, oid: str, on: bool, box: Box, **extra: object) -> None:
+        """Record ToggleObjectOn / Off of `oid` and switch it."""
         self.check_resolves(oid.split("|")[0], oid)
         self.act("ToggleObjectOn" if on else "ToggleObjectOff", box, objectId=oid, **extra)
         self.world.toggle(oid, on)

@@ -43,6 +43,7 @@ class Receptacle:
 
     @property
     def openable(self) -> bool:
+        """Whether things go inside this receptacle (it opens and closes)."""
         return self.kind == "inside"
 
 

@@ -63,6 +63,7 @@ class Box:
         ).astype(np.float64)
 
     def center(self) -> tuple[float, float, float]:
+        """The centre point of the box."""
         return ((self.x0 + self.x1) / 2, (self.y0 + self.y1) / 2, (self.z0 + self.z1) / 2)
 
 
@@ -86,6 +87,7 @@ class Camera:
     size: int = 300
 
     def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The camera's eye and its right, up and forward unit vectors in world coordinates."""
         r = math.radians(self.rotation)
         h = math.radians(self.horizon)
         flat = np.array([math.sin(r), 0.0, math.cos(r)])
@@ -97,6 +99,7 @@ class Camera:
 
     @property
     def focal(self) -> float:
+        """The focal length in pixels for the field of view."""
         return (self.size / 2) / math.tan(math.radians(FIELD_OF_VIEW / 2))
 
     def to_camera(self, points: np.ndarray) -> np.ndarray:
@@ -191,10 +194,12 @@ class Painter:
         self.draw.polygon([(float(u), float(v)) for u, v in px], fill=color)
 
     def polygon(self, world: np.ndarray, color: Color) -> None:
+        """Fill the polygon whose corners are the world points `world` (N, 3)."""
         cam, px = self.to_camera(world)
         self.polygon_cam(cam, px, color)
 
     def box(self, box: Box) -> None:
+        """Draw the faces of `box` that face the camera."""
         faces = visible_faces(box, self.eye)
         if not faces:
             return

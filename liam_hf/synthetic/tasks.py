@@ -167,6 +167,7 @@ class Expert:
 
     @property
     def fp(self) -> FloorPlan:
+        """The floor plan of the episode."""
         return self.ep.fp
 
     def goto_thing(self, t: Thing) -> None:

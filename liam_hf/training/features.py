@@ -34,6 +34,7 @@ class NoText:
     """The lookup of a model with `use_language=false` and no frames: no features at all, no tokenising."""
 
     def batch(self, rows: Any, lengths: Any = None, *, images: bool = False, text: bool = True) -> dict:
+        """No model inputs: the model reads neither language features nor frames."""
         return {}
 
 

@@ -186,6 +186,7 @@ class Chromium:
         return base64.b64decode(self.send("Page.captureScreenshot", {"format": "png"})["data"])
 
     def close(self) -> None:
+        """Close the browser (killed if it has not exited 10 s after Browser.close), its pipes and its log."""
         try:
             if self._proc.poll() is None:
                 try:

@@ -61,10 +61,12 @@ class ViewEpisode:
 
     @property
     def action_label(self) -> str:
+        """The label of the episode's actions: the agent's in a rollout, else the true ones."""
         return "agent's action" if self.source == "rollout" else "true action"
 
     @property
     def num_steps(self) -> int:
+        """Number of steps of the episode."""
         return len(self.actions)
 
     @property
