@@ -50,6 +50,7 @@ MODALITY_STEPS = [
 
 
 def pct(x: float) -> str:
+    """A fraction as a percentage with two decimals."""
     return f"{100 * x:.2f}"
 
 
@@ -59,11 +60,12 @@ def base_name(name: str) -> str:
 
 
 def model_table(results: dict[str, Any]) -> list[str]:
+    """Accuracy and macro-F1 of every model and baseline on both splits, then the paper's Table 2 rows."""
     models = sorted(results[SPLITS[0]]["models"], key=lambda n: (list(ROWS).index(base_name(n)), n))
     lines = [
         (
-            "| model (this repo, no pixels, CPU recipe) | valid_seen acc | valid_seen macro-F1 | valid_unseen acc "
-            "| valid_unseen macro-F1 |"
+            "| model (this repo, no pixels, CPU recipe) | valid_seen acc | valid_seen macro-F1 | "
+            "valid_unseen acc | valid_unseen macro-F1 |"
         ),
         "|---|---|---|---|---|",
     ]
@@ -75,7 +77,8 @@ def model_table(results: dict[str, Any]) -> list[str]:
         lines.append(f"| `{name}`: {DESCRIPTIONS.get(base_name(name), '')} | {' | '.join(cells)} |")
     for name in sorted(results[SPLITS[0]]["baselines"]):
         cells = [
-            f"{pct(results[s]['baselines'][name]['accuracy'])} | {pct(results[s]['baselines'][name]['macro_f1'])}"
+            f"{pct(results[s]['baselines'][name]['accuracy'])} | "
+            f"{pct(results[s]['baselines'][name]['macro_f1'])}"
             for s in SPLITS
         ]
         lines.append(f"| baseline `{name}` (fitted on train) | {' | '.join(cells)} |")
@@ -88,6 +91,7 @@ def model_table(results: dict[str, Any]) -> list[str]:
 
 
 def rare_table(results: dict[str, Any]) -> list[str]:
+    """Per-class F1 of the rare interaction actions for every model of seed 0, per split."""
     lines = ["| model | split | " + " | ".join(RARE) + " |", "|---|---|" + "---|" * len(RARE)]
     for name in sorted(results[SPLITS[0]]["models"], key=lambda n: (list(ROWS).index(base_name(n)), n)):
         if "-seed" in name:
@@ -100,6 +104,7 @@ def rare_table(results: dict[str, Any]) -> list[str]:
 
 
 def modality_lines(results: dict[str, Any]) -> list[str]:
+    """What each input adds: the accuracy and macro-F1 differences of the rows that differ by it."""
     models = results[SPLITS[0]]["models"]
     lines = []
     for what, before, after in MODALITY_STEPS:
@@ -118,6 +123,7 @@ def modality_lines(results: dict[str, Any]) -> list[str]:
 
 
 def seed_lines(results: dict[str, Any]) -> list[str]:
+    """Mean, standard deviation and range over the seeds of every row run with more than one seed."""
     models = results["valid_unseen"]["models"]
     rows = {}
     for name in models:
@@ -132,12 +138,14 @@ def seed_lines(results: dict[str, Any]) -> list[str]:
             lines.append(
                 f"- `{row}`, {len(names)} seeds, {s}: accuracy {statistics.mean(acc):.2f} +- "
                 f"{statistics.stdev(acc):.2f} (min {min(acc):.2f}, max {max(acc):.2f}); macro-F1 "
-                f"{statistics.mean(f1):.2f} +- {statistics.stdev(f1):.2f} (min {min(f1):.2f}, max {max(f1):.2f})"
+                f"{statistics.mean(f1):.2f} +- {statistics.stdev(f1):.2f} (min {min(f1):.2f}, max "
+                f"{max(f1):.2f})"
             )
     return lines or ["- only one seed was run per row (see below)."]
 
 
 def best_line(results: dict[str, Any]) -> list[str]:
+    """The best model on valid_unseen, the baselines it beats, and whether the stretch goal is met."""
     unseen = results["valid_unseen"]
     best = max(
         unseen["models"], key=lambda n: unseen["models"][n]["accuracy"] + unseen["models"][n]["macro_f1"]
@@ -150,10 +158,12 @@ def best_line(results: dict[str, Any]) -> list[str]:
     ]
     return [
         (
-            f"Best on valid_unseen (accuracy + macro-F1): `{best}`, {pct(m['accuracy'])} / {pct(m['macro_f1'])}. "
-            f"It beats {len(beaten)} of the {len(unseen['baselines'])} action-history baselines on both accuracy and "
-            f"macro-F1 ({', '.join(f'`{b}`' for b in sorted(beaten)) or 'none'}); the stretch goal (>= 80 accuracy "
-            f"and >= 65 macro-F1) is {'met' if m['accuracy'] >= 0.8 and m['macro_f1'] >= 0.65 else 'not met'}."
+            f"Best on valid_unseen (accuracy + macro-F1): `{best}`, {pct(m['accuracy'])} / "
+            f"{pct(m['macro_f1'])}. It beats {len(beaten)} of the {len(unseen['baselines'])} action-history "
+            "baselines on both accuracy and macro-F1 "
+            f"({', '.join(f'`{b}`' for b in sorted(beaten)) or 'none'}); the stretch goal (>= 80 accuracy "
+            "and >= 65 macro-F1) is "
+            f"{'met' if m['accuracy'] >= 0.8 and m['macro_f1'] >= 0.65 else 'not met'}."
         )
     ]
 
@@ -173,6 +183,7 @@ def not_run_lines(results: dict[str, Any]) -> list[str]:
 
 
 def runs_lines(notes: dict[str, Any]) -> list[str]:
+    """The config, seed, steps, timings and command of every run."""
     lines = [
         "| model | config | seed | steps | train s | eval s | command |",
         "|---|---|---|---|---|---|---|",
@@ -186,23 +197,30 @@ def runs_lines(notes: dict[str, Any]) -> list[str]:
     return lines
 
 
-def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any] | None) -> str:
+def intro_lines(notes: dict[str, Any]) -> list[str]:
+    """The title, what was trained and evaluated, and the CPUs the runs used."""
     cpus = sorted({n["cpu"] for n in notes.values()})
-    recipe = json.dumps(CPU_RECIPE, sort_keys=True)
-    parts = [
+    return [
         "# Real ALFRED without pixels",
         "",
         (
-            "LIAM trained on the real ALFRED train split (all 21,025 annotations of 6,574 trials available; no frames "
-            "exist here, so `use_images=false`: every frame feature is one learned vector) and evaluated "
-            "teacher-forced on valid_seen and valid_unseen, one annotation per trial (251 / 255 trials), as the "
-            "authors evaluate. Accuracy is over all steps; macro-F1 is the mean per-class F1 over the real classes "
-            "present in the ground truth or the predictions (the paper does not say how its F1 averages). "
-            "Generated by `python scripts/alfred_results_md.py` from `results/alfred_no_pixels.json`."
+            "LIAM trained on the real ALFRED train split (all 21,025 annotations of 6,574 trials available; "
+            "no frames exist here, so `use_images=false`: every frame feature is one learned vector) and "
+            "evaluated teacher-forced on valid_seen and valid_unseen, one annotation per trial (251 / 255 "
+            "trials), as the authors evaluate. Accuracy is over all steps; macro-F1 is the mean per-class F1 "
+            "over the real classes present in the ground truth or the predictions (the paper does not say "
+            "how its F1 averages). Generated by `python scripts/alfred_results_md.py` from "
+            "`results/alfred_no_pixels.json`."
         ),
         "",
         f"CPU: {', '.join(cpus)} (2 vCPUs shared with other jobs: timings are wall-clock under load).",
         "",
+    ]
+
+
+def results_lines(results: dict[str, Any]) -> list[str]:
+    """The results table, the best model, what each modality adds, rare classes and the spread over seeds."""
+    return [
         "## Results",
         "",
         *model_table(results),
@@ -211,8 +229,8 @@ def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any]
         "",
         *not_run_lines(results),
         (
-            "The paper's rows use frames (and pre-trained or aligned CLIP weights); ours use none, so they are a "
-            "reference point, not a like-for-like comparison."
+            "The paper's rows use frames (and pre-trained or aligned CLIP weights); ours use none, so they "
+            "are a reference point, not a like-for-like comparison."
         ),
         "",
         "## What each modality adds",
@@ -227,31 +245,46 @@ def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any]
         "",
         *seed_lines(results),
         "",
+    ]
+
+
+def clip_lines() -> list[str]:
+    """Why the CLIP text tower has random weights here, and how to run with pre-trained ones."""
+    return [
         "## The CLIP text tower has random weights here",
         "",
         (
-            "No pre-trained CLIP weights can be downloaded on these machines, so the ViT-B-32 text tower is randomly "
-            "initialised (seeded) and frozen. Each word still gets a fixed, distinct 512-d feature (a random but "
-            "deterministic function of its BPE tokens), so the model can learn what each word means for the actions "
-            "through the adapter, but nothing of CLIP's language knowledge carries over: synonyms and unseen words "
-            "share nothing, and visual grounding is absent. With pre-trained weights, run the same command with "
-            "`--pretrained <open_clip tag or checkpoint file>` (it sets `model.clip_pretrained`); the text cache keys "
-            "on the backbone's fingerprint, so those features are cached separately."
+            "No pre-trained CLIP weights can be downloaded on these machines, so the ViT-B-32 text tower is "
+            "randomly initialised (seeded) and frozen. Each word still gets a fixed, distinct 512-d feature "
+            "(a random but deterministic function of its BPE tokens), so the model can learn what each word "
+            "means for the actions through the adapter, but nothing of CLIP's language knowledge carries "
+            "over: synonyms and unseen words share nothing, and visual grounding is absent. With pre-trained "
+            "weights, run the same command with `--pretrained <open_clip tag or checkpoint file>` (it sets "
+            "`model.clip_pretrained`); the text cache keys on the backbone's fingerprint, so those features "
+            "are cached separately."
         ),
         "",
+    ]
+
+
+def recipe_lines(notes: dict[str, Any]) -> list[str]:
+    """The CPU and GPU recipes, the command of every run, and how this file is regenerated."""
+    recipe = json.dumps(CPU_RECIPE, sort_keys=True)
+    return [
         "## Recipes and commands",
         "",
         (
-            "CPU recipe (what produced every number above): the row's config under `configs/` with these overrides "
-            f"(`scripts/alfred_no_pixels.py --recipe cpu`): `{recipe}`. `max_steps` optimisation steps of 16 "
-            "annotations drawn by the seeded data order from all train annotations (a random subset, without "
-            "repeats within an epoch); `--max_steps N` changes it."
+            "CPU recipe (what produced every number above): the row's config under `configs/` with these "
+            f"overrides (`scripts/alfred_no_pixels.py --recipe cpu`): `{recipe}`. `max_steps` optimisation "
+            "steps of 16 annotations drawn by the seeded data order from all train annotations (a random "
+            "subset, without repeats within an epoch); `--max_steps N` changes it."
         ),
         "",
         (
-            "Paper-size GPU recipe: `python scripts/alfred_no_pixels.py --data_source PATH --recipe gpu` (the configs "
-            "as they are: hidden size 768, 2 layers, 8 heads, batch 16, 21 epochs over all 21,025 annotations, "
-            "AdamW 1e-4 -> 1e-5 cosine, mixed precision auto). Checkpoints and models go to `runs/` (git-ignored)."
+            "Paper-size GPU recipe: `python scripts/alfred_no_pixels.py --data_source PATH --recipe gpu` "
+            "(the configs as they are: hidden size 768, 2 layers, 8 heads, batch 16, 21 epochs over all "
+            "21,025 annotations, AdamW 1e-4 -> 1e-5 cosine, mixed precision auto). Checkpoints and models go "
+            "to `runs/` (git-ignored)."
         ),
         "",
         *runs_lines(notes),
@@ -263,24 +296,41 @@ def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any]
         "",
         "Then `python scripts/alfred_results_md.py` writes this file.",
     ]
-    if build:
-        parts += [
-            "",
-            "## Text cache build",
-            "",
-            (
-                f"All {build['annotations']:,} annotations of {', '.join(build['splits'])} at "
-                f"{build['granularity']} granularity: {build['distinct_units']:,} distinct units, read and split in "
-                f"{build['seconds_reading_and_splitting']} s, encoded (batches cut to their longest row) in "
-                f"{build['seconds_encoding']} s, {build['seconds_total']} s in total with {build['torch_threads']} "
-                f"torch thread(s), load average {build['load_average_1min_at_end']} at the end, on {build['cpu']}. "
-                f"Command: `{build['command']}`."
-            ),
-        ]
+
+
+def build_lines(build: dict[str, Any] | None) -> list[str]:
+    """The text cache build's timings (nothing when text_cache_build.json is absent)."""
+    if not build:
+        return []
+    return [
+        "",
+        "## Text cache build",
+        "",
+        (
+            f"All {build['annotations']:,} annotations of {', '.join(build['splits'])} at "
+            f"{build['granularity']} granularity: {build['distinct_units']:,} distinct units, read and split "
+            f"in {build['seconds_reading_and_splitting']} s, encoded (batches cut to their longest row) in "
+            f"{build['seconds_encoding']} s, {build['seconds_total']} s in total with "
+            f"{build['torch_threads']} torch thread(s), load average {build['load_average_1min_at_end']} at "
+            f"the end, on {build['cpu']}. Command: `{build['command']}`."
+        ),
+    ]
+
+
+def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any] | None) -> str:
+    """RESULTS.md: its sections in order."""
+    parts = [
+        *intro_lines(notes),
+        *results_lines(results),
+        *clip_lines(),
+        *recipe_lines(notes),
+        *build_lines(build),
+    ]
     return "\n".join(parts) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Read the results files and write RESULTS.md; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", default=str(REPO / "results" / "alfred_no_pixels.json"))
     parser.add_argument("--out", default=str(REPO / "RESULTS.md"))
