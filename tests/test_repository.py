@@ -1,24 +1,25 @@
 """Repository rules that are checked, not trusted.
 
 Shipped files cite the package's own docs/design.md (never a document the repository does not contain), every
-cited section exists, and no function outside tests grows past 80 lines.
+cited section exists, no function outside tests grows past 80 lines, and ruff's rule sets hold everywhere.
 """
 
 from __future__ import annotations
 
 import ast
+import importlib.util
 import re
 import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_FUNCTION_LINES = 80
 #: Functions still over the limit, in files other helpers are splitting (issue 16 item 4). Each entry
 #: must still be too long (so a split function leaves this list) and no new one may join it.
-KNOWN_LONG_FUNCTIONS = {
-    "liam_hf/commands/demo.py::run_demo",
-    "scripts/alfred_results_md.py::render",
-}
+KNOWN_LONG_FUNCTIONS: set[str] = set()
 
 
 def _tracked(*patterns: str) -> list[Path]:
@@ -72,3 +73,18 @@ def test_no_function_outside_tests_exceeds_80_lines():
     assert not new, f"functions over {MAX_FUNCTION_LINES} lines (split them into named steps): {new}"
     fixed = KNOWN_LONG_FUNCTIONS - set(found)
     assert not fixed, f"{sorted(fixed)} are short now: remove them from KNOWN_LONG_FUNCTIONS"
+
+
+HAS_RUFF = importlib.util.find_spec("ruff") is not None
+
+
+@pytest.mark.skipif(not HAS_RUFF, reason="ruff is not installed (pip install -e .[dev])")
+def test_ruff_check_is_clean():
+    """`ruff check` with the rule sets pyproject.toml selects (F, E, W, I, B, D) finds nothing here."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", str(REPO)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, f"ruff check found problems:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"

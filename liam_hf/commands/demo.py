@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -128,34 +129,19 @@ def closed_loop_summary(closed_loop: dict[str, Any]) -> dict[str, Any]:
     return {"closed_loop_valid_unseen": metrics, "closed_loop_beats_every_baseline": beats}
 
 
-def run_demo(cfg: DemoConfig) -> dict[str, Any]:
-    """Run the demo; returns the results dict (also written to <out>/results/results.json)."""
-    import torch
+#: Optimiser settings of the two pre-training stages (the demo's small CLIP learns from scratch).
+PRETRAIN_SETTINGS: dict[str, dict[str, Any]] = {
+    "image-action": {"batch_size": 64, "learning_rate": 1e-3, "weight_decay": 0.2},
+    "triple": {"batch_size": 3, "learning_rate": 5e-4, "weight_decay": 0.2, "max_frames": 32},
+}
 
-    from liam_hf.data.rows import load_rows
-    from liam_hf.evaluation.evaluate import matching_accuracies
-    from liam_hf.evaluation.report import results_table
-    from liam_hf.evaluation.rollout import rollout_table
-    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
-    from liam_hf.precision import decide_precision, default_device_type
+Lap = Callable[[str, float], None]
+
+
+def _synthetic_data(cfg: DemoConfig, data: Path) -> None:
+    """Generate the synthetic mini-ALFRED into `data`, unless a previous demo left it there."""
     from liam_hf.synthetic import generate_synthetic_alfred
-    from liam_hf.training.trainer import build_model, train
 
-    t0 = time.perf_counter()
-    out = Path(cfg.out)
-    data = out / "data"
-    timings: dict[str, float] = {}
-    precision, why = decide_precision(cfg.mixed_precision, default_device_type())
-    print(
-        f"[demo] mixed precision {cfg.mixed_precision} -> {'fp32' if precision == 'no' else precision} "
-        f"({why})"
-    )
-
-    def lap(name: str, start: float) -> None:
-        timings[name] = round(time.perf_counter() - start, 1)
-        print(f"[demo] {name}: {timings[name]:.1f} s", flush=True)
-
-    t = time.perf_counter()
     if not (data / "json_2.1.0" / "train").is_dir():
         generate_synthetic_alfred(
             data,
@@ -165,18 +151,22 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             num_floor_plans=cfg.num_floor_plans,
             overwrite=True,
         )
-    lap("synthetic data", t)
 
-    ia_cfg = _stage_config(
-        cfg,
-        "image-action",
-        out / "pretrain_image_action",
-        data,
-        batch_size=64,
-        max_steps=cfg.image_action_steps,
-        learning_rate=1e-3,
-        weight_decay=0.2,
-    )
+
+def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, dict[str, Any]]:
+    """Zero-shot matching, image-action then triple pre-training, and the matching accuracies of both.
+
+    Returns the triple stage's model folder and the valid_seen matching accuracies of each model.
+    """
+    import torch
+
+    from liam_hf.data.rows import load_rows
+    from liam_hf.evaluation.evaluate import matching_accuracies
+    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
+    from liam_hf.training.trainer import build_model, train
+
+    image_action = dict(PRETRAIN_SETTINGS["image-action"], max_steps=cfg.image_action_steps)
+    ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data, **image_action)
     valid = load_rows(str(data), "valid_seen", annotations="first")
 
     t = time.perf_counter()
@@ -191,20 +181,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     ia = train(ia_cfg)
     lap("pre-training, image-action", t)
     t = time.perf_counter()
-    tri = train(
-        _stage_config(
-            cfg,
-            "triple",
-            out / "pretrain_triple",
-            data,
-            batch_size=3,
-            max_steps=cfg.triple_steps,
-            learning_rate=5e-4,
-            weight_decay=0.2,
-            max_frames=32,
-            init_from=str(ia),
-        )
-    )
+    triple = dict(PRETRAIN_SETTINGS["triple"], max_steps=cfg.triple_steps, init_from=str(ia))
+    tri = train(_stage_config(cfg, "triple", out / "pretrain_triple", data, **triple))
     lap("pre-training, triple", t)
     t = time.perf_counter()
     for name, path in (("image-action", ia), ("triple", tri)):
@@ -213,9 +191,14 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             model.config.pretraining_stage = "image-action"
         matching[name] = matching_accuracies(model, processor, valid)
     lap("matching accuracies", t)
+    return tri, matching
 
-    t = time.perf_counter()
-    e2e = train(
+
+def _train_end_to_end(cfg: DemoConfig, out: Path, data: Path, tri: Any) -> Any:
+    """End-to-end training from the triple stage (CLIP frozen); returns the model folder."""
+    from liam_hf.training.trainer import train
+
+    return train(
         _stage_config(
             cfg,
             "train",
@@ -230,33 +213,26 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             model={"use_map": cfg.use_map},
         )
     )
-    lap("end-to-end training", t)
 
-    t = time.perf_counter()
-    results = _evaluate(cfg, e2e, data, out / "results")
-    lap("evaluation (with the two ablations)", t)
-    closed_loop = None
-    if cfg.rollout:
-        t = time.perf_counter()
-        closed_loop = _closed_loop(cfg, e2e, data, out)
-        lap("closed-loop rollout", t)
+
+def beats_every_baseline(results: dict[str, Any]) -> dict[str, bool]:
+    """Per split, whether the model beats every action-history baseline on both accuracy and macro-F1."""
     beats = {}
     for split in SPLITS:
         r = results[split]
         beats[split] = all(
             r["accuracy"] > b["accuracy"] and r["macro_f1"] > b["macro_f1"] for b in r["baselines"].values()
         )
-    summary = {
-        "wall_time_s": round(time.perf_counter() - t0, 1),
-        "timings_s": timings,
-        "matching_valid_seen": matching,
-        "beats_every_baseline": beats,
-        "margin_over_best_baseline_points": baseline_margins(results),
-        "mixed_precision": precision,
-    }
-    if closed_loop is not None:
-        summary.update(closed_loop_summary(closed_loop))
-    (out / "results" / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return beats
+
+
+def _results_markdown(
+    results: dict[str, Any], matching: dict[str, Any], closed_loop: dict[str, Any] | None
+) -> str:
+    """The results tables: teacher-forced metrics, matching accuracies, and the closed loop when run."""
+    from liam_hf.evaluation.report import results_table
+    from liam_hf.evaluation.rollout import rollout_table
+
     matching_md = [
         "",
         (
@@ -275,6 +251,56 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         table += "\nClosed loop (`liam rollout`, the policy's own actions fed back):\n\n" + rollout_table(
             closed_loop
         )
+    return table
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    """Run the demo; returns the results dict (also written to <out>/results/results.json)."""
+    from liam_hf.precision import decide_precision, default_device_type
+
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    data = out / "data"
+    timings: dict[str, float] = {}
+    precision, why = decide_precision(cfg.mixed_precision, default_device_type())
+    print(
+        f"[demo] mixed precision {cfg.mixed_precision} -> {'fp32' if precision == 'no' else precision} "
+        f"({why})"
+    )
+
+    def lap(name: str, start: float) -> None:
+        timings[name] = round(time.perf_counter() - start, 1)
+        print(f"[demo] {name}: {timings[name]:.1f} s", flush=True)
+
+    t = time.perf_counter()
+    _synthetic_data(cfg, data)
+    lap("synthetic data", t)
+    tri, matching = _pretrain(cfg, out, data, lap)
+    t = time.perf_counter()
+    e2e = _train_end_to_end(cfg, out, data, tri)
+    lap("end-to-end training", t)
+
+    t = time.perf_counter()
+    results = _evaluate(cfg, e2e, data, out / "results")
+    lap("evaluation (with the two ablations)", t)
+    closed_loop = None
+    if cfg.rollout:
+        t = time.perf_counter()
+        closed_loop = _closed_loop(cfg, e2e, data, out)
+        lap("closed-loop rollout", t)
+    beats = beats_every_baseline(results)
+    summary = {
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+        "timings_s": timings,
+        "matching_valid_seen": matching,
+        "beats_every_baseline": beats,
+        "margin_over_best_baseline_points": baseline_margins(results),
+        "mixed_precision": precision,
+    }
+    if closed_loop is not None:
+        summary.update(closed_loop_summary(closed_loop))
+    (out / "results" / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    table = _results_markdown(results, matching, closed_loop)
     (out / "results" / "results.md").write_text(table, encoding="utf-8")
     print()
     print(table)
