@@ -243,8 +243,41 @@ class LiamAdapter(nn.Module):
         return self.act(self.shortcut(features)) + branch
 
 
+class _GeluMaxPool(torch.autograd.Function):
+    """2x2 max-pool of GELU(x) for a channels-last x (N, C, H, W); the backward runs on the picked positions.
+
+    For the backward it keeps only what the pool picked: the pre-activations at the chosen positions and their
+    indices. The backward applies GELU's derivative at those positions and scatters it (every other
+    position's gradient is zero), equal to autograd through GELU then max-pool, which runs GELU's backward
+    over all 4x as many positions and keeps both full-size tensors.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        activated = F.gelu(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        pooled, index = F.max_pool2d(activated, 2, return_indices=True)
+        index = index.permute(0, 2, 3, 1).reshape(n, -1, c)  # (N, pooled H*W, C) flat positions in a plane
+        ctx.save_for_backward(x.permute(0, 2, 3, 1).reshape(n, h * w, c).gather(1, index), index)
+        ctx.input_shape = (n, c, h, w)
+        return pooled
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        picked, index = ctx.saved_tensors
+        n, c, h, w = ctx.input_shape
+        grad = torch.ops.aten.gelu_backward(grad.permute(0, 2, 3, 1).reshape(n, -1, c), picked)
+        return picked.new_zeros(n, h * w, c).scatter_(1, index, grad).view(n, h, w, c).permute(0, 3, 1, 2)
+
+
 class LiamMapEncoder(nn.Module):
-    """Semantic map (C, 60, 60) -> hidden: two 3x3 convs with GELU, 2x2 max-pool, Linear + GELU."""
+    """Semantic map (C, 60, 60) -> hidden: two 3x3 convs with GELU, 2x2 max-pool, Linear + GELU.
+
+    The convolutions run channels-last (oneDNN's fast layout for few channels; benchmarks/BENCHMARKS.md);
+    GELU runs on the (N, H, W, C) view of those tensors, since torch's GELU on a channels-last tensor takes
+    a path several times slower. The result equals the plain NCHW computation up to float rounding.
+    """
 
     def __init__(self, config: LiamConfig) -> None:
         super().__init__()
@@ -254,9 +287,15 @@ class LiamMapEncoder(nn.Module):
         self.proj = nn.Linear(32 * (config.map_size // 2) ** 2, config.hidden_size)
         self.act = nn.GELU()
 
+    def _conv_act(self, conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+        """GELU(conv(x)) for a channels-last x, channels-last out."""
+        return self.act(conv(x).permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
-        x = self.pool(self.act(self.conv2(self.act(self.conv1(maps)))))
-        return self.act(self.proj(x.flatten(1)))
+        """(N, C, 60, 60) maps -> (N, hidden)."""
+        x = maps.contiguous(memory_format=torch.channels_last)
+        x = _GeluMaxPool.apply(self.conv2(self._conv_act(self.conv1, x)))
+        return self.act(self.proj(x.contiguous().flatten(1)))
 
 
 class LiamImageActionFusion(nn.Module):

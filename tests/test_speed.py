@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 
 from tests.conftest import tiny_liam_config
@@ -28,3 +29,30 @@ def test_map_encoder_runs_only_on_real_steps() -> None:
         short = model(**{k: v[1:] if k in text else v[1:, :2] for k, v in batch.items()})
     assert seen[0] == int(step_mask.sum()) == 7
     torch.testing.assert_close(padded[1, :2], short.action_logits[0], rtol=0, atol=1e-5)
+
+
+def test_map_encoder_equals_the_plain_nchw_computation() -> None:
+    """The fast map encoder gives the outputs and weight gradients of the plain NCHW autograd composition.
+
+    Fast: channels-last, with its fused GELU / max-pool backward. Ties in the pool included (sparse binary
+    maps make many equal values in a window).
+    """
+    torch.manual_seed(0)
+    encoder = LiamForActionPrediction(tiny_liam_config(use_map=True, map_channels=6)).map_encoder
+    maps = (torch.rand(5, 6, 60, 60) > 0.9).float()
+    grad = torch.randn(5, encoder.proj.out_features)
+
+    def outputs(fast: bool) -> list[torch.Tensor]:
+        encoder.zero_grad(set_to_none=True)
+        if fast:
+            out = encoder(maps)
+        else:
+            x = F.max_pool2d(F.gelu(encoder.conv2(F.gelu(encoder.conv1(maps)))), 2)
+            out = F.gelu(encoder.proj(x.flatten(1)))
+        out.backward(grad)
+        return [out.detach()] + [p.grad for p in encoder.parameters()]
+
+    for plain, fast in zip(outputs(False), outputs(True), strict=True):
+        torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        assert encoder(maps[:1]).shape == (1, encoder.proj.out_features)
