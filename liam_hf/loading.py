@@ -73,8 +73,8 @@ def load_model(
         model = cls.from_pretrained(path, allow_missing_weights=allow_missing_weights)
     except (ValueError, OSError) as exc:  # LiamConfig's range checks, strict weights, unreadable files
         raise CheckpointError(f"cannot load the model in {path}: {exc}") from exc
-    try:
-        processor = LiamProcessor.from_pretrained(path)
+    try:  # this package's own classes, never code from the folder (and never a "run the custom code?" prompt)
+        processor = LiamProcessor.from_pretrained(path, trust_remote_code=False)
     except (OSError, ValueError):
         processor = LiamProcessor.from_config(model.config)
     processor.check_config(model.config)  # fail fast: vocabularies, granularity, sizes agree

@@ -329,3 +329,28 @@ def test_output_folder_that_is_a_file_fails_before_any_work(synth, tmp_path, mon
         cfg = load_config(EvalConfig, overrides={"model_path": "m", "output_dir": str(locked / "eval")})
         with pytest.raises(ConfigError, match="not writable"):
             evaluation.evaluate(cfg)
+
+
+def test_loading_a_model_folder_runs_none_of_its_code_and_never_prompts(tmp_path):
+    """A model folder carries its remote code (for Hub users without the package); `load_model` uses this
+    package's classes instead. Before the fix, loading the processor in a fresh interpreter asked "Do you wish
+    to run the custom code? [y/N]" on the terminal (a "y" would have run the folder's Python)."""
+    from liam_hf import hub
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction
+    from liam_hf.processing.processing_liam import LiamProcessor
+
+    model = LiamForActionPrediction(tiny_liam_config(use_images=False, use_map=False))
+    folder = hub.save_model_folder(model, LiamProcessor.from_config(model.config), tmp_path / "model")
+    marker = tmp_path / "ran"
+    for code in folder.glob("*.py"):  # a stranger's folder: its code leaves a trace if it is ever imported
+        code.write_text(f"open({str(marker)!r}, 'w').close()\n" + code.read_text())
+    script = "from liam_hf.loading import load_model; load_model(__import__('sys').argv[1]); print('loaded')"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    run = subprocess.run(
+        [sys.executable, "-c", script, str(folder)],
+        capture_output=True, text=True, stdin=subprocess.DEVNULL, env=env, timeout=300, check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    assert "loaded" in run.stdout
+    assert "custom code" not in run.stdout + run.stderr
+    assert not marker.exists()
