@@ -332,12 +332,15 @@ def test_output_folder_that_is_a_file_fails_before_any_work(synth, tmp_path, mon
 
 
 def test_loading_a_model_folder_runs_none_of_its_code_and_never_prompts(tmp_path):
-    """A model folder carries its remote code (for Hub users without the package); `load_model` uses this
-    package's classes instead. Before the fix, loading the processor in a fresh interpreter asked "Do you wish
-    to run the custom code? [y/N]" on the terminal (a "y" would have run the folder's Python)."""
-    from liam_hf import hub
+    """`load_model` uses this package's classes, never the remote code a model folder carries.
+
+    Before the fix, loading the processor in a fresh interpreter asked "Do you wish to run the custom code?
+    [y/N]" on the terminal (a "y" would have run the folder's Python).
+    """
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction
     from liam_hf.processing.processing_liam import LiamProcessor
+
+    from liam_hf import hub
 
     model = LiamForActionPrediction(tiny_liam_config(use_images=False, use_map=False))
     folder = hub.save_model_folder(model, LiamProcessor.from_config(model.config), tmp_path / "model")
