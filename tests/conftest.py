@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import os
 
 import pytest
@@ -44,3 +45,11 @@ def _text_cache_in_tmp(tmp_path_factory: pytest.TempPathFactory) -> None:
 def tiny_clip_config() -> dict:
     """A fresh copy of TINY_CLIP_CONFIG (an open_clip model config dict)."""
     return copy.deepcopy(TINY_CLIP_CONFIG)
+
+
+class Terminal(io.StringIO):
+    """A captured stderr that says it is a terminal (tqdm's ``disable=None`` shows bars only on one)."""
+
+    def isatty(self) -> bool:
+        return True
+

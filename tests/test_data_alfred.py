@@ -6,9 +6,10 @@ import json
 import shutil
 from pathlib import Path
 
+import datasets
 import numpy as np
 import pytest
-from liam_hf.processing.processing_liam import OBJECT_TO_ID
+from liam_hf.processing.processing_liam import ACTIONS, NUM_REAL_ACTIONS, OBJECT_TO_ID
 
 from liam_hf.data.alfred import FEATURES, AlfredFormatError, SkipReport, load_alfred
 
@@ -178,7 +179,12 @@ def test_rows_columns_actions_objects(tiny: Path, tmp_path: Path) -> None:
     assert row["task_type"] == "look_at_obj_in_light" and row["floor_plan"] == "FloorPlan1"
     assert [r["annotation_index"] for r in ds] == [0, 1, 2, 0, 1]
     full = ds[3]
-    assert full["actions"] == [
+    # actions are ClassLabel ids, as in any datasets classification column, named by the model's vocabulary
+    labels = ds.features["actions"].feature
+    assert isinstance(labels, datasets.ClassLabel) and labels.names == list(ACTIONS[:NUM_REAL_ACTIONS])
+    assert full["actions"] == [labels.str2int(a) for a in labels.int2str(full["actions"])]
+    assert full["actions"] == [ACTIONS.index(a) for a in labels.int2str(full["actions"])]  # the model's ids
+    assert labels.int2str(full["actions"]) == [
         "LookDown_15",
         "MoveAhead_25",
         "RotateRight_90",
@@ -317,7 +323,8 @@ def test_missing_layout_is_a_clear_error(tmp_path: Path) -> None:
 
 def _check_plan_rows(ds) -> None:
     for r in ds.select_columns(["actions", "objects", "high_idx"]):
-        assert r["actions"][-1] == "<<stop>>" and "<<stop>>" not in r["actions"][:-1]
+        stop = ds.features["actions"].feature.str2int("<<stop>>")
+        assert r["actions"][-1] == stop and stop not in r["actions"][:-1]
         assert len(r["objects"]) == len(r["actions"]) == len(r["high_idx"])
         assert all(o is None or o in OBJECT_TO_ID for o in r["objects"])
 

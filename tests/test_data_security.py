@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import datasets
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -27,7 +28,7 @@ import pytest
 from PIL import Image
 from test_parquet import _script
 
-from liam_hf.data.alfred import AlfredFormatError, SkipReport, load_alfred
+from liam_hf.data.alfred import ACTION_LABELS, FEATURES, AlfredFormatError, SkipReport, load_alfred
 from liam_hf.data.maps import semantic_maps
 from liam_hf.data.parquet import build_alfred_parquet
 
@@ -363,7 +364,7 @@ def _rewrite_shard(shard: Path, fn) -> None:
         ("object_positions.z", lambda r: r["object_positions"]["z"].__setitem__(1, float("nan"))),
         ("reachable_positions.x", lambda r: r["reachable_positions"]["x"].__setitem__(0, 3e38)),
         ("high_idx", lambda r: r["high_idx"].__setitem__(0, -4)),
-        ("actions", lambda r: r["actions"].__setitem__(0, "Teleport")),
+        ("actions", lambda r: r["actions"].__setitem__(0, 13)),  # ClassLabel ids are 0 .. 12
     ],
 )
 def test_bad_row_in_a_shard_names_file_trial_and_field(built: Path, tmp_path: Path, field: str, edit) -> None:
@@ -381,6 +382,32 @@ def test_bad_row_in_a_shard_names_file_trial_and_field(built: Path, tmp_path: Pa
         assert len(trials) > 0 and trials.count(trial) == whole - 1
         skipped = SkipReport.read(report).skipped
         assert len(skipped) == 1 and skipped[0]["file"] == str(shard) and skipped[0]["field"].endswith(field)
+
+
+def _as_an_earlier_build(shard: Path) -> None:
+    """Rewrite `shard` as builds before ClassLabel actions wrote it: action names in a string column."""
+    labels = ACTION_LABELS
+    rows = pq.read_table(shard).to_pylist()
+    for row in rows:
+        row["actions"] = labels.int2str(row["actions"])
+    earlier = datasets.Features({**FEATURES, "actions": datasets.List(datasets.Value("string"))})
+    pq.write_table(pa.Table.from_pylist(rows, schema=earlier.arrow_schema), shard)
+
+
+def test_shards_of_an_earlier_build_are_read_with_action_ids(built: Path, tmp_path: Path) -> None:
+    want = load_alfred(built, SPLIT, cache_dir=str(tmp_path / "a"))["actions"][:]
+    for i in range(4):
+        _as_an_earlier_build(_shard(built, i))
+    assert pq.read_schema(_shard(built, 0)).field("actions").type == pa.list_(pa.string())
+    for streaming in (False, True):
+        ds = load_alfred(built, SPLIT, streaming=streaming, cache_dir=str(tmp_path / "b"))
+        assert ds.features == FEATURES and [r["actions"] for r in ds] == want
+    shard = _shard(built, 3)
+    trial = pq.read_table(shard, columns=["trial"]).column("trial")[0].as_py()
+    _rewrite_shard(shard, lambda rows: rows[0]["actions"].__setitem__(0, "Teleport"))
+    with pytest.raises(AlfredFormatError, match=trial) as err:
+        load_alfred(built, SPLIT, cache_dir=str(tmp_path / "c"))
+    assert err.value.file == str(shard) and err.value.field == "actions" and "'Teleport'" in str(err.value)
 
 
 def test_hub_dataset_gets_the_same_checks(built: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -6,12 +6,15 @@ Round trip, node split, DataLoader workers, atomic builds.
 from __future__ import annotations
 
 import importlib.util
+import io
 import json
+import sys
 from pathlib import Path
 
 import datasets
 import numpy as np
 import pytest
+from conftest import Terminal
 from test_data_alfred import DEFAULT_LOWS, write_layouts, write_trial
 
 from liam_hf.data.alfred import FEATURES, AlfredFormatError, load_alfred
@@ -78,7 +81,7 @@ def _comparable(row: dict) -> dict:
     return out
 
 
-def test_layout_card_and_features(raw: Path, built: Path) -> None:
+def test_layout_card_and_features(raw: Path, built: Path, tmp_path: Path) -> None:
     files = sorted(p.name for p in (built / "data").iterdir())
     assert [f for f in files if f.startswith("valid")] == [
         f"valid_seen-0000{i}-of-00004.parquet" for i in range(4)
@@ -86,6 +89,7 @@ def test_layout_card_and_features(raw: Path, built: Path) -> None:
     assert "tests_seen-00000-of-00001.parquet" in files  # 1 trial: 1 shard
     card = (built / "README.md").read_text()
     assert "configs:" in card and "path: data/valid_seen-*.parquet" in card
+    assert '`ClassLabel` ids' in card and 'features["actions"].feature.names' in card
     for published in (
         card,
         (built / "build_report.json").read_text(),
@@ -94,11 +98,19 @@ def test_layout_card_and_features(raw: Path, built: Path) -> None:
             "a local path would be published"
         )
     assert not list(built.parent.glob(".*tmp*"))
-    ds = datasets.load_dataset(str(built), split="valid_seen")  # the card's configs find the split
+    ds = datasets.load_dataset(str(built), split="valid_seen", cache_dir=str(tmp_path))  # found by the card
     assert ds.features == FEATURES
     assert isinstance(ds.features["frames"].feature, datasets.Image)
     report = json.loads((built / "build_report.json").read_text())
     assert report["splits"]["valid_seen"]["rows"] == len(ds) == sum(1 + i % 3 for i in range(NUM_TRIALS))
+
+
+def test_build_draws_a_progress_bar_on_a_terminal_only(raw: Path, tmp_path: Path, monkeypatch) -> None:
+    for stream, drawn in ((Terminal(), True), (io.StringIO(), False)):
+        monkeypatch.setattr(sys, "stderr", stream)
+        argv = ["--alfred-root", str(raw), "--out", str(tmp_path / f"out-{drawn}"), "--splits", "valid_seen"]
+        assert _script().main([*argv, "--num-shards", "2"]) == 0
+        assert ("valid_seen shards: 100%" in stream.getvalue() and "2/2" in stream.getvalue()) is drawn, drawn
 
 
 def test_streaming_shards_equal_raw_reader_in_order(raw: Path, built: Path, tmp_path: Path) -> None:

@@ -289,10 +289,11 @@ def test_loads_through_the_reader_with_one_frame_per_step(synth: Path) -> None:
         ds = alfred.load_alfred(synth / "json_2.1.0", split)
         assert len(ds) == 3 * len(_trials(synth, split))
         for row in ds:
-            assert row["actions"][-1] == "<<stop>>"
+            actions = ds.features["actions"].feature.int2str(row["actions"])  # ClassLabel ids
+            assert actions[-1] == "<<stop>>"
             assert len(row["frames"]) == len(row["actions"]) == len(row["objects"])
             assert row["goal"] and row["instructions"]
-            steps = zip(row["actions"], row["objects"], strict=True)
+            steps = zip(actions, row["objects"], strict=True)
             acted = {o for a, o in steps if a in INTERACTION_ACTIONS}
             assert None not in acted
     maps = pytest.importorskip("liam_hf.data.maps", reason="the map code (liam_hf/data/maps.py) is missing")

@@ -37,7 +37,14 @@ from liam_hf.data.checks import (
     inside,
     plain_file_name,
 )
-from liam_hf.data.shards import check_shard_file, check_shard_set, frame_problems, invalid_rows, split_files
+from liam_hf.data.labels import ACTION_NAMES
+from liam_hf.data.shards import (
+    check_shard_file,
+    check_shard_set,
+    frame_problems,
+    invalid_rows,
+    split_files,
+)
 from liam_hf.processing.processing_liam import (
     API_TO_DISCRETE,
     EXECUTABLE_ACTIONS,
@@ -57,6 +64,10 @@ IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png")
 _f32 = datasets.Value("float32")
 _str = datasets.Value("string")
 
+#: The labels of ``actions`` (``features["actions"].feature.names`` / ``int2str``): a row's ids are the
+#: default model's action ids.
+ACTION_LABELS = datasets.ClassLabel(names=list(ACTION_NAMES))
+
 #: Declared row schema (docs/design.md 4.1). ``objects`` holds ``None`` where a step acts on no object.
 FEATURES = datasets.Features(
     {
@@ -68,7 +79,7 @@ FEATURES = datasets.Features(
         "floor_plan": _str,  # "FloorPlan301"
         "goal": _str,  # task_desc, stripped
         "instructions": datasets.List(_str),  # high_descs, stripped
-        "actions": datasets.List(_str),  # discrete names (docs/design.md 6.1), ending with <<stop>>
+        "actions": datasets.List(ACTION_LABELS),  # docs/design.md 6.1; the last is <<stop>>
         "objects": datasets.List(_str),  # one per action: object class (docs/design.md 6.2) or None
         "high_idx": datasets.List(datasets.Value("int32")),  # subgoal index of each action
         "frames": datasets.List(datasets.Image()),  # one per action where pixels exist, else []
@@ -623,6 +634,16 @@ def _looks_like_repo_id(source: str) -> bool:
     )
 
 
+def hub_dataset_id(source: str | os.PathLike | None) -> str | None:
+    """Return ``source`` where ``load_alfred`` reads it from the Hub (a repo id, no local folder), else None.
+
+    What a model card may name as its training data: a local path is never published.
+    """
+    if not source or Path(source).exists() or not _looks_like_repo_id(str(source)):
+        return None
+    return str(source)
+
+
 def _load_raw(
     raw_root: Path,
     split: str,
@@ -824,4 +845,4 @@ def load_alfred(
 
 
 #: Bumped when the row contents produced from the same files change (invalidates datasets' cache).
-_CODE_VERSION = "alfred-rows-2"
+_CODE_VERSION = "alfred-rows-3"

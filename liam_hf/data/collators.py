@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from liam_hf.data.labels import action_names
 from liam_hf.processing.processing_liam import PAD_ACTION_ID, STOP_ACTION, action_id
 
 #: Keys of a processor batch that the models' forward passes do not take.
@@ -88,7 +89,7 @@ class EpisodeCollator:
             kwargs["instructions"] = [instruction_of(r) for r in rows]
         have_actions = all(len(r["actions"]) for r in rows)
         if have_actions:
-            kwargs["actions"] = [list(r["actions"][:n]) for r, n in zip(rows, lengths, strict=True)]
+            kwargs["actions"] = [action_names(r["actions"][:n]) for r, n in zip(rows, lengths, strict=True)]
             if self.with_labels:
                 kwargs["objects"] = [list(r["objects"][:n]) for r, n in zip(rows, lengths, strict=True)]
         use_cached_images = self.features is not None and self.use_images
@@ -128,7 +129,10 @@ class PairCollator:
         pixel_values = pixel_values.reshape(len(samples), 2, *pixel_values.shape[1:])
         actions = torch.tensor(
             [
-                [action_id(r["actions"][t], f"{r.get('task_id', '?')} step {t}"), PAD_ACTION_ID]
+                [
+                    action_id(action_names(r["actions"][t : t + 1])[0], f"{r.get('task_id', '?')} step {t}"),
+                    PAD_ACTION_ID,
+                ]
                 for r, t in samples
             ],
             dtype=torch.long,
@@ -147,7 +151,8 @@ def pair_index(rows: Any, max_frames: int | None = None) -> list[tuple[int, int]
         n = min(len(actions), nframes)
         if max_frames:
             n = min(n, max_frames)
+        names = action_names(actions[: n - 1])
         for t in range(n - 1):
-            if actions[t] != STOP_ACTION:
+            if names[t] != STOP_ACTION:
                 out.append((i, t))
     return out

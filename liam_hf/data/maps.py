@@ -33,6 +33,7 @@ from liam_hf.data.checks import (
     checked_number,
     number_problem,
 )
+from liam_hf.data.labels import action_names
 
 GRID = 240  #: cells per side
 CELL = 0.05  #: metres per cell
@@ -221,7 +222,8 @@ def semantic_maps(
 ) -> np.ndarray:
     """float32 maps (T, 4 + len(object_classes), resolution, resolution) of one row (docs/design.md 4.2).
 
-    ``example`` is a row of ``load_alfred`` (start_pose, reachable_positions, object_positions, actions).
+    ``example`` is a row of ``load_alfred`` (start_pose, reachable_positions, object_positions, actions as
+    ``ClassLabel`` ids or names).
     ``actions`` overrides the row's actions (an agent passes the actions done so far plus one placeholder:
     map t only uses actions 0..t-1, T = len(actions)). A row with ``precomputed_maps`` (a folder or file of
     the authors' per-step 240 x 240 x C maps) is read from there instead (``load_precomputed_maps``).
@@ -232,7 +234,7 @@ def semantic_maps(
         return load_precomputed_maps(example["precomputed_maps"], resolution=resolution)
     check_geometry(example)
     pool = GRID // resolution
-    acts = list(example["actions"] if actions is None else actions)
+    acts = action_names(example["actions"] if actions is None else actions)
     T = len(acts)
     C = NUM_BASE_CHANNELS + len(object_classes)
     if T == 0:

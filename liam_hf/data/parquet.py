@@ -244,7 +244,9 @@ Trials skipped as invalid: {skipped} (see `build_report.json`).
 - `task_id`, `trial` (`<task>/<trial>` under the split folder), `split`, `annotation_index`, `task_type`, \
 `floor_plan`
 - `goal` (task_desc), `instructions` (high_descs), both stripped
-- `actions`: discrete action names ending with `<<stop>>` (empty for the test splits)
+- `actions`: the discrete actions as `ClassLabel` ids, ending with `<<stop>>` (empty for the test splits); the
+  names are `features["actions"].feature.names` (`int2str` / `str2int`), and the ids are a LIAM model's
+  action ids
 - `objects`: the object class of each step (receptacle first, class before the first `|`), null where none
 - `high_idx`: the subgoal of each step
 - `frames`: the first image of each low action plus the last image (E.T.), empty where no pixels exist

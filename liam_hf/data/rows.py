@@ -9,6 +9,7 @@ import pyarrow.compute as pc
 
 from liam_hf.data.alfred import load_alfred
 from liam_hf.data.errors import DataError
+from liam_hf.data.labels import action_names
 
 
 def load_rows(
@@ -48,7 +49,28 @@ def load_rows(
             f"data_source {source!r} is not a local folder, and as a Hub dataset id it cannot be reached "
             f"({exc}); pass the path of an ALFRED json_2.1.0 folder or Parquet shards"
         ) from exc
-    return rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
+    return with_action_names(rows.cast_column("frames", datasets.List(datasets.Image(decode=False))))
+
+
+def with_action_names(rows: Any) -> Any:
+    """Give `load_alfred` rows whose `actions` read as names (the processor, maps and metrics take names).
+
+    The rows store the actions as `ClassLabel` ids, as a `datasets` user expects; this decodes them on
+    access (lazily: nothing is rewritten), and leaves rows that already hold names as they are.
+    """
+    labels = rows.features["actions"].feature
+    if not isinstance(labels, datasets.ClassLabel):
+        return rows
+
+    def named(batch: dict[str, Any]) -> dict[str, Any]:
+        if "actions" in batch:
+            batch["actions"] = [action_names(ids) for ids in batch["actions"]]
+        return batch
+
+    if isinstance(rows, datasets.IterableDataset):
+        features = datasets.Features({**rows.features, "actions": datasets.List(datasets.Value("string"))})
+        return rows.map(named, batched=True, batch_size=1, features=features)  # batch of 1: frames not held
+    return rows.with_transform(named)
 
 
 def frame_counts(rows: Any) -> list[int]:

@@ -24,7 +24,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from liam_hf.data.checks import POSE_LIMITS, POSITION_LIMIT_M, AlfredFormatError, check_image, number_problem
-from liam_hf.processing.processing_liam import EXECUTABLE_ACTIONS, OBJECT_TO_ID, STOP_ACTION
+from liam_hf.data.labels import ACTION_NAMES
+from liam_hf.processing.processing_liam import OBJECT_TO_ID
 
 _SHARD = re.compile(r"(?P<split>.+)-(?P<index>\d{5})-of-(?P<count>\d{5})\.parquet")
 #: Columns the row checks read (everything but the frames' bytes and the texts).
@@ -89,10 +90,15 @@ def check_shard_set(files: Sequence[str], split: str) -> None:
         )
 
 
-def check_shard_file(path: str | os.PathLike, schema: pa.Schema) -> int:
-    """Raise unless ``path`` is a readable Parquet file with exactly ``schema``'s columns.
+#: Column types of shards written by earlier builds that are still read (``datasets`` casts them to the
+#: declared feature): ``actions`` as names, before they were stored as ``ClassLabel`` ids.
+EARLIER_TYPES: dict[str, pa.DataType] = {"actions": pa.list_(pa.string())}
 
-    Returns its rows.
+
+def check_shard_file(path: str | os.PathLike, schema: pa.Schema) -> int:
+    """Raise unless ``path`` is a readable Parquet file with ``schema``'s columns; return its row count.
+
+    Each column has the schema's type (or its earlier type in ``EARLIER_TYPES``), and there are no others.
     """
     if os.path.getsize(path) == 0:
         raise AlfredFormatError(
@@ -108,10 +114,9 @@ def check_shard_file(path: str | os.PathLike, schema: pa.Schema) -> int:
     for field in schema:
         if field.name not in got.names:
             raise AlfredFormatError(path, field.name, f"column missing; expected {field.type}")
-        if not got.field(field.name).type.equals(field.type):
-            raise AlfredFormatError(
-                path, field.name, f"expected type {field.type}, got {got.field(field.name).type}"
-            )
+        found = got.field(field.name).type
+        if not (found.equals(field.type) or found.equals(EARLIER_TYPES.get(field.name, field.type))):
+            raise AlfredFormatError(path, field.name, f"expected type {field.type}, got {found}")
     extra = [n for n in got.names if n not in schema.names]
     if extra:
         raise AlfredFormatError(path, extra[0], f"unexpected column(s) {extra}; expected {schema.names}")
@@ -167,8 +172,10 @@ def _row_problems(table: pa.Table):
         keys = ("class", "x", "z") if column == "object_positions" else ("x", "z")
         yield _same_lengths(column, [struct.field(k) for k in keys], keys)
     actions = table.column("actions").combine_chunks()
-    names = set(EXECUTABLE_ACTIONS) | {STOP_ACTION}
-    yield _vocabulary_rule("actions", actions, names, "an action name")
+    if pa.types.is_string(actions.type.value_type):  # a shard of an earlier build: names
+        yield _vocabulary_rule("actions", actions, set(ACTION_NAMES), "an action name")
+    else:
+        yield _label_rule("actions", actions, ACTION_NAMES)
     objects = table.column("objects").combine_chunks()
     yield _vocabulary_rule("objects", objects, set(OBJECT_TO_ID), "null or an object class", allow_null=True)
     high_idx = table.column("high_idx").combine_chunks()
@@ -213,6 +220,17 @@ def _vocabulary_rule(
     for p, r in zip(positions[::-1], rows[::-1], strict=True):
         first[int(r)] = values[int(p)].as_py()
     return field, sorted(first), lambda r: f"{first[r]!r} is not {expected} of the vocabulary"
+
+
+def _label_rule(field: str, lists: pa.ListArray, names: Sequence[str]):
+    """Find the ``ClassLabel`` ids outside ``0 .. len(names) - 1``."""
+    values = lists.flatten().to_numpy(zero_copy_only=False).astype(np.float64)  # nulls -> nan
+    rows = _row_of_values(lists)
+    first = {}
+    for i in np.nonzero(~((values >= 0) & (values < len(names))))[0][::-1]:
+        first[int(rows[i])] = values[i]
+    expected = f"an id of the {len(names)} labels (0 .. {len(names) - 1}: {', '.join(names)})"
+    return field, sorted(first), lambda r: f"label {first[r]:g} is not {expected}"
 
 
 def _high_idx_rule(lists: pa.ListArray):

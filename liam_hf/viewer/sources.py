@@ -14,8 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from liam_hf.data.alfred import load_alfred
+from liam_hf.data.rows import with_action_names
 from liam_hf.evaluation.predictions import PredictionsFormatError, read_predictions
 from liam_hf.viewer.episode import Prediction, ViewEpisode, episode_from_row
+
+
+def _named_rows(data_source: str, split: str, annotations: str) -> Any:
+    """Read the rows of one split with frames decoded and actions as names (episodes are drawn from them)."""
+    return with_action_names(load_alfred(data_source, split, annotations=annotations))
 
 
 def iter_rows(
@@ -24,7 +30,7 @@ def iter_rows(
     """The rows of one split (frames decoded), at most `max_episodes`."""
     if not data_source:
         raise ValueError("data_source is not set (an ALFRED json_2.1.0 folder, Parquet folder or Hub id)")
-    rows = load_alfred(data_source, split, annotations=annotations)
+    rows = _named_rows(data_source, split, annotations)
     count = len(rows) if max_episodes is None else min(max_episodes, len(rows))
     for i in range(count):
         yield rows[i]
@@ -88,7 +94,7 @@ def prediction_episodes(
     records = doc["episodes"][:max_episodes] if max_episodes is not None else doc["episodes"]
     wanted = {(r["trial"], int(r["annotation_index"])): r for r in records}
     classes = tuple(doc.get("map_object_classes") or ()) if object_classes is None else tuple(object_classes)
-    rows = load_alfred(source, doc["split"], annotations=doc.get("annotations", "all"))
+    rows = _named_rows(source, doc["split"], doc.get("annotations", "all"))
     keys = zip(rows["trial"], rows["annotation_index"], strict=True)
     index = {(t, int(a)): i for i, (t, a) in enumerate(keys)}
     missing = [k for k in wanted if k not in index]
@@ -161,7 +167,7 @@ def rollout_episodes(
         data_source = (doc.get("settings") or {}).get("data_source")
     episodes = []
     for split, by_policy in doc.get("results", {}).items():
-        rows = load_alfred(data_source, split, annotations="first")
+        rows = _named_rows(data_source, split, "first")
         index = {t: i for i, t in enumerate(rows["trial"])}
         for entry in by_policy.values():
             for record in entry["episodes"][:max_episodes]:
