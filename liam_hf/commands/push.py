@@ -29,6 +29,16 @@ def card_results(results: dict[str, Any]) -> dict[str, dict[str, float]]:
     return out
 
 
+def saved_card_datasets(model_path: str) -> list[str] | None:
+    """Return the Hub datasets the saved card names (`liam train` names Hub data only, no local path)."""
+    card = Path(model_path) / "README.md"
+    if not card.is_file():
+        return None
+    from huggingface_hub import ModelCard
+
+    return list(ModelCard.load(card).data.datasets or []) or None
+
+
 def push(cfg: PushConfig) -> Any:
     """Upload (or with dry_run, write to cfg.dry_run_dir) the folder for `cfg.model_path`."""
     from liam_hf.evaluation.report import results_table
@@ -64,6 +74,7 @@ def push(cfg: PushConfig) -> Any:
         results_table=table,
         training_config=train_cfg,
         attachments=cfg.gifs,
+        datasets=saved_card_datasets(cfg.model_path),
     )
     print(f"wrote {out}" if cfg.dry_run else f"pushed to {cfg.repo_id}: {out}")
     return out

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from liam_hf.config_files import ConfigError, config_to_dict, save_config
+from liam_hf.data.alfred import hub_dataset_id
 from liam_hf.data.collators import EpisodeCollator, PairCollator, episode_length
 from liam_hf.data.errors import DataError
 from liam_hf.data.parquet import split_by_node
@@ -743,8 +744,12 @@ def _save_model(folder: Path, model: Any, processor: Any, cfg: TrainConfig) -> N
     model.save_pretrained(folder)
     processor.save_pretrained(folder)
     save_config(cfg, folder / TRAINING_CONFIG_FILE)
+    hub_data = hub_dataset_id(cfg.data_source)  # the card names Hub data only, never a local path
     card = make_model_card(
-        model.config, pretraining=cfg.stage != "train", training_config=config_to_dict(cfg)
+        model.config,
+        pretraining=cfg.stage != "train",
+        training_config=config_to_dict(cfg),
+        datasets=[hub_data] if hub_data else None,
     )
     (folder / "README.md").write_text(card, encoding="utf-8")
 
