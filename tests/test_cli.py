@@ -164,26 +164,13 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
         assert set(results[split]) >= {"accuracy", "macro_f1", "per_class", "baselines"}
         assert set(results[split]["baselines"]) == {"previous_action", "last_3_actions", "last_5_actions"}
         assert (ev / f"confusion_{split}.png").exists()
-    assert "| LIAM |" in capsys.readouterr().out
+    shown = capsys.readouterr()
+    assert "| LIAM |" in shown.out and "teacher-forced: 100%" in shown.err  # progress_bar is on by default
     pred = tmp_path / "pred.json"
-    assert (
-        main(
-            [
-                "predict",
-                "--model_path",
-                str(out),
-                "--data_source",
-                str(synth),
-                "--split",
-                "valid_seen",
-                "--max_steps",
-                "5",
-                "--output",
-                str(pred),
-            ]
-        )
-        == 0
-    )
+    for flags in ([], ["--no-progress_bar"]):
+        argv = ["predict", "--model_path", str(out), "--data_source", str(synth), "--split", "valid_seen"]
+        assert main([*argv, "--max_steps", "5", "--output", str(pred), *flags]) == 0
+        assert ("predict valid_seen: 100%" in capsys.readouterr().err) == (not flags), flags
     actions = json.loads(pred.read_text())
     assert len(actions) == 4 and all(1 <= len(a) <= 5 for a in actions.values())
     push_dir = tmp_path / "push"

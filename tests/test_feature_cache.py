@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import Terminal
 from liam_hf.processing.processing_liam import LiamProcessor
 from test_data_alfred import DEFAULT_LOWS, write_layouts, write_trial
 
@@ -94,6 +97,13 @@ def test_cache_holds_each_rows_features(rows, processor, tmp_path: Path, granula
     info = read_cache_info(out)
     assert info["fingerprint"] == enc.clip_fingerprint() and info["granularity"] == granularity
     assert info["processor"]["image_size"] == 32
+
+
+def test_build_draws_a_progress_bar_on_a_terminal_only(rows, processor, tmp_path: Path, monkeypatch) -> None:
+    for stream, drawn in ((Terminal(), True), (io.StringIO(), False)):
+        monkeypatch.setattr(sys, "stderr", stream)
+        build_feature_cache(rows, FakeEncoder(), processor, tmp_path / f"cache-{drawn}", batch_size=4)
+        assert ("feature cache: 100%" in stream.getvalue() and "3/3" in stream.getvalue()) is drawn, drawn
 
 
 def test_lookup_batch_pads_text_and_cuts_frames(rows, processor, tmp_path: Path) -> None:
