@@ -52,4 +52,3 @@ class Terminal(io.StringIO):
 
     def isatty(self) -> bool:
         return True
-

@@ -89,7 +89,7 @@ def test_layout_card_and_features(raw: Path, built: Path, tmp_path: Path) -> Non
     assert "tests_seen-00000-of-00001.parquet" in files  # 1 trial: 1 shard
     card = (built / "README.md").read_text()
     assert "configs:" in card and "path: data/valid_seen-*.parquet" in card
-    assert '`ClassLabel` ids' in card and 'features["actions"].feature.names' in card
+    assert "`ClassLabel` ids" in card and 'features["actions"].feature.names' in card
     for published in (
         card,
         (built / "build_report.json").read_text(),
