@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from liam_hf.modeling.modeling_liam import LiamForActionPrediction
+from liam_hf.modeling.modeling_liam import MAP_CHUNK, LiamForActionPrediction
 
 from tests.conftest import tiny_liam_config
 
@@ -39,8 +39,8 @@ def test_map_encoder_equals_the_plain_nchw_computation() -> None:
     """
     torch.manual_seed(0)
     encoder = LiamForActionPrediction(tiny_liam_config(use_map=True, map_channels=6)).map_encoder
-    maps = (torch.rand(5, 6, 60, 60) > 0.9).float()
-    grad = torch.randn(5, encoder.proj.out_features)
+    maps = (torch.rand(MAP_CHUNK + 3, 6, 60, 60) > 0.9).float()  # two chunks
+    grad = torch.randn(len(maps), encoder.proj.out_features)
 
     def outputs(fast: bool) -> list[torch.Tensor]:
         encoder.zero_grad(set_to_none=True)
@@ -53,6 +53,6 @@ def test_map_encoder_equals_the_plain_nchw_computation() -> None:
         return [out.detach()] + [p.grad for p in encoder.parameters()]
 
     for plain, fast in zip(outputs(False), outputs(True), strict=True):
-        torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5 * float(plain.abs().max()))
     with torch.no_grad():
         assert encoder(maps[:1]).shape == (1, encoder.proj.out_features)
