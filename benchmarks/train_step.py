@@ -9,10 +9,13 @@ forward and backward). `cache_speedup` times the same step when the frozen CLIP 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import types
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks.common import interleaved, matmul_fn
@@ -20,12 +23,22 @@ from benchmarks.common import interleaved, matmul_fn
 WORDS = 28
 
 
-def full_size_model(use_map: bool = True) -> Any:
-    """The paper-size LIAM (ViT-B-32 config, random weights), CLIP frozen as in end-to-end training."""
+#: The model part of scripts/alfred_no_pixels.py's CPU recipe (width 128, no dropout, no frames).
+CPU_RECIPE_MODEL = {
+    "hidden_size": 128, "intermediate_size": 256, "num_attention_heads": 4, "adapter_hidden_size": 128,
+    "attention_dropout": 0.0, "dropout": 0.0, "adapter_dropout": 0.0, "use_images": False,
+}  # fmt: skip
+
+
+def full_size_model(use_map: bool = True, **config: Any) -> Any:
+    """The paper-size LIAM (ViT-B-32 config, random weights), CLIP frozen as in end-to-end training.
+
+    `config` overrides LiamConfig fields.
+    """
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 
     torch.manual_seed(0)
-    return LiamForActionPrediction.from_open_clip("ViT-B-32", use_map=use_map, freeze_clip=True)
+    return LiamForActionPrediction.from_open_clip("ViT-B-32", use_map=use_map, freeze_clip=True, **config)
 
 
 def episode_batch(model: Any, lengths: list[int], raw_frames: bool = False) -> dict[str, torch.Tensor]:
@@ -48,7 +61,7 @@ def episode_batch(model: Any, lengths: list[int], raw_frames: bool = False) -> d
     if raw_frames:
         size = config.clip_model_config["vision_cfg"]["image_size"]
         batch["pixel_values"] = torch.randn(b, t, 3, size, size, generator=g)
-    else:
+    elif config.use_images:
         batch["image_embeds"] = torch.randn(b, t, d, generator=g)
     if config.use_map:
         batch["maps"] = (torch.rand(b, t, config.map_channels, 60, 60, generator=g) > 0.9).float()
@@ -80,6 +93,86 @@ def count_flops(fn: Callable[[], object]) -> tuple[float, dict[str, float]]:
     return float(counter.get_total_flops()), per_op
 
 
+def plain_map_encoder(encoder: Any, maps: torch.Tensor) -> torch.Tensor:
+    """The map encoder as plain NCHW autograd operations (its implementation before this round)."""
+    x = F.max_pool2d(F.gelu(encoder.conv2(F.gelu(encoder.conv1(maps)))), 2)
+    return F.gelu(encoder.proj(x.flatten(1)))
+
+
+@contextlib.contextmanager
+def plain_encoder(model: Any) -> Iterator[None]:
+    """Run `model`'s map encoder as `plain_map_encoder` inside the block (the "before" of a comparison)."""
+    encoder = model.map_encoder
+    encoder.forward = types.MethodType(plain_map_encoder, encoder)
+    try:
+        yield
+    finally:
+        del encoder.forward
+
+
+def plain_step(model: Any, step: Callable[[], float]) -> Callable[[], float]:
+    """`step` with the plain NCHW map encoder."""
+
+    def run() -> float:
+        with plain_encoder(model):
+            return step()
+
+    return run
+
+
+def map_encoder_layout(model: Any, lengths: list[int], repeats: int) -> dict[str, float]:
+    """The map encoder's forward + backward on the batch's real steps: plain NCHW vs this one.
+
+    This one: channels-last, GELU on the NHWC view, the fused GELU / max-pool backward. With the largest
+    difference of outputs and weight gradients between the two.
+    """
+    batch = episode_batch(model, lengths)
+    maps = batch["maps"][batch["step_mask"].bool()]
+    encoder = model.map_encoder
+    grad = torch.randn(maps.shape[0], model.config.hidden_size, generator=torch.Generator().manual_seed(1))
+
+    def run(fn: Callable[[Any, torch.Tensor], torch.Tensor]) -> list[torch.Tensor]:
+        encoder.zero_grad(set_to_none=True)
+        out = fn(encoder, maps)
+        out.backward(grad)
+        return [out.detach()] + [p.grad for p in encoder.parameters()]
+
+    def module(enc: Any, x: torch.Tensor) -> torch.Tensor:
+        return enc(x)
+
+    plain, fast = run(plain_map_encoder), run(module)
+    t = interleaved({"plain": lambda: run(plain_map_encoder), "fast": lambda: run(module)}, repeats)
+    return {
+        "map_encoder_plain_nchw_s": t["plain"],
+        "map_encoder_s": t["fast"],
+        "map_encoder_layout_speedup": t["plain"] / t["fast"],
+        "map_encoder_max_abs_diff_output": float((plain[0] - fast[0]).abs().max()),
+        "map_encoder_max_rel_diff_weight_grad": max(float((a - b).abs().max() / a.abs().max())
+                                                    for a, b in zip(plain[1:], fast[1:], strict=True)),
+    }  # fmt: skip
+
+
+def cpu_recipe_steps(lengths: list[int], repeats: int) -> dict[str, Any]:
+    """The CPU-recipe step of scripts/alfred_no_pixels.py (width 128, no frames): plain vs this map encoder.
+
+    With the 4-channel map and the 4 + 16 object-channel map, and without the map, all interleaved.
+    """
+    result: dict[str, Any] = {"episode_lengths": lengths}
+    no_map = full_size_model(use_map=False, **CPU_RECIPE_MODEL)
+    fns = {"no_map": step_fn(no_map, episode_batch(no_map, lengths))}
+    for channels in (4, 20):
+        model = full_size_model(map_channels=channels, **CPU_RECIPE_MODEL)
+        step = step_fn(model, episode_batch(model, lengths))
+        fns[f"map{channels}"], fns[f"map{channels}_plain"] = step, plain_step(model, step)
+    t = interleaved(fns, repeats)
+    for channels in (4, 20):
+        result[f"map{channels}_plain_nchw_step_s"] = t[f"map{channels}_plain"]
+        result[f"map{channels}_step_s"] = t[f"map{channels}"]
+        result[f"map{channels}_speedup"] = t[f"map{channels}_plain"] / t[f"map{channels}"]
+    result["no_map_step_s"] = t["no_map"]
+    return result
+
+
 def map_encoder_padding(model: Any, lengths: list[int], repeats: int) -> dict[str, float]:
     """The map encoder's forward + backward on every padded step (before) vs the real steps only (now)."""
     batch = episode_batch(model, lengths)
@@ -98,18 +191,26 @@ def map_encoder_padding(model: Any, lengths: list[int], repeats: int) -> dict[st
     }
 
 
-def measure(lengths: list[int], repeats: int, raw_lengths: list[int], raw_repeats: int) -> dict[str, Any]:
-    """flop_efficiency of the cached step, and cache_speedup (raw frames vs cached, same episodes)."""
+def measure(
+    lengths: list[int], repeats: int, raw_lengths: list[int], raw_repeats: int, cpu_recipe: bool = True
+) -> dict[str, Any]:
+    """flop_efficiency of the cached step and cache_speedup (raw frames vs cached, same episodes).
+
+    Also the map encoder's before / after figures and (`cpu_recipe`) those of the CPU-recipe step on the
+    same episodes.
+    """
     model = full_size_model()
     cached = step_fn(model, episode_batch(model, lengths))
     flops, per_op = count_flops(cached)
     peak, peak_flops = matmul_fn()
     peak_reps = 5
-    times = interleaved({"step": cached, "peak": lambda: [peak() for _ in range(peak_reps)]}, repeats)
+    times = interleaved({"step": cached, "plain": plain_step(model, cached),
+                         "peak": lambda: [peak() for _ in range(peak_reps)]}, repeats)  # fmt: skip
     peak_gflops = peak_flops * peak_reps / times["peak"] / 1e9
     achieved = flops / times["step"] / 1e9
     conv = sum(v for k, v in per_op.items() if "convolution" in k)
     padding = map_encoder_padding(model, lengths, repeats)
+    layout = map_encoder_layout(model, lengths, repeats)
     raw_model = full_size_model()
     raw = step_fn(raw_model, episode_batch(raw_model, raw_lengths, raw_frames=True))
     small = step_fn(model, episode_batch(model, raw_lengths))
@@ -123,10 +224,23 @@ def measure(lengths: list[int], repeats: int, raw_lengths: list[int], raw_repeat
         "conv_gflop_per_step": conv / 1e9,
         "flops_by_op_gflop": {k: round(v / 1e9, 2) for k, v in sorted(per_op.items())},
         "step_seconds": times["step"],
+        "step_seconds_plain_nchw_map_encoder": times["plain"],
+        "flop_efficiency_plain_nchw_map_encoder": flops / times["plain"] / 1e9 / peak_gflops,
         "achieved_gflops": achieved,
         "fp32_peak_gflops": peak_gflops,
         "cache_speedup_episode_lengths": raw_lengths,
         "raw_frames_step_seconds": pair["raw"],
         "cached_step_seconds_same_episodes": pair["cached"],
         **padding,
+        **layout,
+        **({"cpu_recipe": cpu_recipe_steps(lengths, repeats)} if cpu_recipe else {}),
     }
+
+
+if __name__ == "__main__":  # python -m benchmarks.train_step: the CPU-recipe comparison alone
+    import json
+
+    from benchmarks.common import alfred_train_lengths, cpu_description, sample_lengths
+
+    recipe = cpu_recipe_steps(sample_lengths(alfred_train_lengths(), 16), 3)
+    print(json.dumps({"machine": cpu_description(), **recipe}, indent=2))
