@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import platform
 import subprocess
 import sys
@@ -36,21 +37,21 @@ ROWS = {
 }
 SPLITS = ("valid_seen", "valid_unseen")
 BASELINE_ORDERS = (1, 3, 5, 9)
-#: The CPU recipe (2 cores shared with other jobs): width 128, no dropout, a high learning rate, fp32, and 60
-#: steps of 16 annotations (960 annotations drawn at random from all 21,025 by the seeded data order).
+#: The CPU recipe (one core per run): width 128, no dropout, a high learning rate, fp32, and 1,500 steps of 16
+#: annotations (24,000 annotations drawn by the seeded data order from all 21,025: about 1.14 epochs).
 CPU_RECIPE: dict[str, Any] = {
     "annotations": "all",
-    "max_steps": 60,
+    "max_steps": 1500,
     "batch_size": 16,
     "learning_rate": 3e-3,
     "min_learning_rate": 3e-4,
-    "warmup_steps": 5,
+    "warmup_steps": 50,
     "mixed_precision": "no",
     "num_workers": 0,
     "save_steps": 0,
     "log_with": "none",
     "progress_bar": False,
-    "logging_steps": 10,
+    "logging_steps": 100,
     "model": {
         "hidden_size": 128,
         "intermediate_size": 256,
@@ -183,6 +184,13 @@ def cpu_model() -> str:
         return platform.processor() or "unknown"
 
 
+def torch_threads() -> int:
+    """The intra-op threads torch used for this run (OMP_NUM_THREADS decides it)."""
+    import torch
+
+    return torch.get_num_threads()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Train and evaluate the chosen rows and seeds, writing their results; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -231,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                     "train_seconds": round(seconds, 1),
                     "eval_seconds": round(time.perf_counter() - start, 1),
                     "cpu": cpu_model(),
+                    "torch_threads": torch_threads(),
+                    "load_average_1min": round(os.getloadavg()[0], 2),
                     "command": "python scripts/alfred_no_pixels.py " + " ".join(argv or sys.argv[1:]),
                 }
             }
