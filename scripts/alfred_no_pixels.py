@@ -66,6 +66,11 @@ CPU_RECIPE: dict[str, Any] = {
 logger = logging.getLogger("alfred_no_pixels")
 
 
+def row_name(row: str, tag: str | None) -> str:
+    """A row's name in the results: the row, or `row@tag` for a variant of the recipe (e.g. fewer steps)."""
+    return row if tag is None else f"{row}@{tag}"
+
+
 def train_config(row: str, args: argparse.Namespace, seed: int) -> Any:
     """The TrainConfig of one row: its config file, the recipe, and this run's data / output / seed."""
     from liam_hf.config_files import load_config
@@ -75,7 +80,7 @@ def train_config(row: str, args: argparse.Namespace, seed: int) -> Any:
     overrides.update(
         {
             "data_source": args.data_source,
-            "output_dir": str(Path(args.out) / f"{row}-seed{seed}"),
+            "output_dir": str(Path(args.out) / f"{row_name(row, args.tag)}-seed{seed}"),
             "seed": seed,
         }
     )
@@ -209,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--skip_baselines", action="store_true", help="keep the baselines already in --results"
     )
+    parser.add_argument(
+        "--tag", default=None, help="name the rows ROW@TAG (a recipe variant: --max_steps 450 --tag 450steps)"
+    )
     parser.add_argument("--baselines_only", action="store_true", help="fit and score the baselines only")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -220,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for row in args.rows:
         for seed in args.seeds:
-            name = row if seed == 0 else f"{row}-seed{seed}"
+            name = row_name(row, args.tag) + ("" if seed == 0 else f"-seed{seed}")
             cfg = train_config(row, args, seed)
             model_dir = train_row(cfg)
             start = time.perf_counter()
