@@ -55,13 +55,29 @@ def pct(x: float) -> str:
 
 
 def base_name(name: str) -> str:
-    """The row of a model name (`row` or `row-seedK`)."""
+    """A model name without its seed (`row`, `row@tag`; the seeds of one recipe share it)."""
     return name.split("-seed")[0]
+
+
+def row_of(name: str) -> str:
+    """The configured row of a model name (`row`, `row-seedK`, `row@tag`, `row@tag-seedK`)."""
+    return base_name(name).split("@")[0]
+
+
+def tag_of(name: str) -> str | None:
+    """The recipe variant of a model name (`row@tag`), None for the CPU recipe itself."""
+    _, at, tag = base_name(name).partition("@")
+    return tag if at else None
+
+
+def ordered(names: Any) -> list[str]:
+    """Model names in the order of ROWS, then the recipe variants, then the seeds."""
+    return sorted(names, key=lambda n: (tag_of(n) or "", list(ROWS).index(row_of(n)), n))
 
 
 def model_table(results: dict[str, Any]) -> list[str]:
     """Accuracy and macro-F1 of every model and baseline on both splits, then the paper's Table 2 rows."""
-    models = sorted(results[SPLITS[0]]["models"], key=lambda n: (list(ROWS).index(base_name(n)), n))
+    models = ordered(results[SPLITS[0]]["models"])
     lines = [
         (
             "| model (this repo, no pixels, CPU recipe) | valid_seen acc | valid_seen macro-F1 | "
@@ -74,7 +90,8 @@ def model_table(results: dict[str, Any]) -> list[str]:
             f"{pct(results[s]['models'][name]['accuracy'])} | {pct(results[s]['models'][name]['macro_f1'])}"
             for s in SPLITS
         ]
-        lines.append(f"| `{name}`: {DESCRIPTIONS.get(base_name(name), '')} | {' | '.join(cells)} |")
+        variant = f" ({tag_of(name)})" if tag_of(name) else ""
+        lines.append(f"| `{name}`: {DESCRIPTIONS[row_of(name)]}{variant} | {' | '.join(cells)} |")
     for name in sorted(results[SPLITS[0]]["baselines"]):
         cells = [
             f"{pct(results[s]['baselines'][name]['accuracy'])} | "
@@ -93,7 +110,7 @@ def model_table(results: dict[str, Any]) -> list[str]:
 def rare_table(results: dict[str, Any]) -> list[str]:
     """Per-class F1 of the rare interaction actions for every model of seed 0, per split."""
     lines = ["| model | split | " + " | ".join(RARE) + " |", "|---|---|" + "---|" * len(RARE)]
-    for name in sorted(results[SPLITS[0]]["models"], key=lambda n: (list(ROWS).index(base_name(n)), n)):
+    for name in ordered(results[SPLITS[0]]["models"]):
         if "-seed" in name:
             continue
         for s in SPLITS:
@@ -107,9 +124,15 @@ def modality_lines(results: dict[str, Any]) -> list[str]:
     """What each input adds: the accuracy and macro-F1 differences of the rows that differ by it."""
     models = results[SPLITS[0]]["models"]
     lines = []
-    for what, before, after in MODALITY_STEPS:
+    tags = sorted({t for t in map(tag_of, models) if t})
+    steps = list(MODALITY_STEPS)
+    steps += [
+        (f"{what}, recipe variant {t}", f"{b}@{t}", f"{a}@{t}") for t in tags for what, b, a in MODALITY_STEPS
+    ]
+    for what, before, after in steps:
         if before not in models or after not in models:
-            lines.append(f"- {what}: not measured (`{before}` or `{after}` was not run).")
+            if "@" not in before:
+                lines.append(f"- {what}: not measured (`{before}` or `{after}` was not run).")
             continue
         deltas = []
         for s in SPLITS:
@@ -175,7 +198,8 @@ def not_run_lines(results: dict[str, Any]) -> list[str]:
     if not missing:
         return []
     return [
-        "Rows configured but not trained here (no CPU time left for them on this shared machine): "
+        "Rows configured but not trained with the CPU recipe here (not enough CPU time on this shared "
+        "machine; a recipe variant of a row, `row@tag`, is listed in the table when it ran): "
         + ", ".join(missing)
         + ". Their numbers come from the same command with `--rows`.",
         "",
@@ -185,14 +209,15 @@ def not_run_lines(results: dict[str, Any]) -> list[str]:
 def runs_lines(notes: dict[str, Any]) -> list[str]:
     """The config, seed, steps, timings and command of every run."""
     lines = [
-        "| model | config | seed | steps | train s | eval s | command |",
-        "|---|---|---|---|---|---|---|",
+        "| model | config | seed | steps | train s | eval s | torch threads | load at end | command |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in sorted(notes):
+    for name in ordered(notes):
         n = notes[name]
         lines.append(
             f"| `{name}` | `{n['config']}` | {n['seed']} | {n.get('max_steps')} | {n['train_seconds']} | "
-            f"{n['eval_seconds']} | `{n['command']}` |"
+            f"{n['eval_seconds']} | {n.get('torch_threads', '-')} | {n.get('load_average_1min', '-')} | "
+            f"`{n['command']}` |"
         )
     return lines
 
