@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,7 @@ def test_actions_are_class_label_ids_read_back_as_names(tmp_path: Path) -> None:
     labels = ids.features["actions"].feature
     names = load_rows(tmp_path, "valid_seen")
     assert list(names["actions"]) == [labels.int2str(a) for a in ids["actions"]]
+    assert list(pickle.loads(pickle.dumps(names))["actions"]) == list(names["actions"])  # spawned workers
     assert [r["actions"] for r in load_rows(tmp_path, "valid_seen", streaming=True)] == list(names["actions"])
     np.testing.assert_array_equal(semantic_maps(ids[0]), semantic_maps(names[0]))
     collate = EpisodeCollator(LiamProcessor(image_size=32), use_images=False, use_map=True)

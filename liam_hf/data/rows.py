@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import datasets
@@ -9,7 +10,6 @@ import pyarrow.compute as pc
 
 from liam_hf.data.alfred import load_alfred
 from liam_hf.data.errors import DataError
-from liam_hf.data.labels import action_names
 
 
 def load_rows(
@@ -61,16 +61,18 @@ def with_action_names(rows: Any) -> Any:
     labels = rows.features["actions"].feature
     if not isinstance(labels, datasets.ClassLabel):
         return rows
-
-    def named(batch: dict[str, Any]) -> dict[str, Any]:
-        if "actions" in batch:
-            batch["actions"] = [action_names(ids) for ids in batch["actions"]]
-        return batch
-
+    named = functools.partial(_named_actions, labels)  # picklable: DataLoader workers may be spawned
     if isinstance(rows, datasets.IterableDataset):
         features = datasets.Features({**rows.features, "actions": datasets.List(datasets.Value("string"))})
         return rows.map(named, batched=True, batch_size=1, features=features)  # batch of 1: frames not held
     return rows.with_transform(named)
+
+
+def _named_actions(labels: datasets.ClassLabel, batch: dict[str, Any]) -> dict[str, Any]:
+    """Replace a batch's action ids by their names under ``labels`` (a batch without actions is kept)."""
+    if "actions" in batch:
+        batch["actions"] = [labels.int2str(list(ids)) for ids in batch["actions"]]
+    return batch
 
 
 def frame_counts(rows: Any) -> list[int]:
