@@ -13,7 +13,7 @@ from liam_hf.synthetic.floorplan import Receptacle
 from liam_hf.synthetic.interact import resolve
 from liam_hf.synthetic.painter import Box, projected_bbox
 from liam_hf.synthetic.planner import Target, best_horizon, plan_navigation, turn_word
-from liam_hf.synthetic.rendering import camera, recep_box, render_png, thing_box
+from liam_hf.synthetic.rendering import Scene, camera, recep_box, scene, thing_box
 from liam_hf.synthetic.world import NAVIGATION, ActionFailed, Thing, World
 
 
@@ -34,7 +34,7 @@ class Episode:
         self.fp = world.fp
         self.low_actions: list[dict] = []
         self.high_pddl: list[dict] = []
-        self.frames: list[bytes] = []
+        self.scenes: list[Scene] = []
         self.images: list[dict] = []
         self.render_enabled = render
         self.high_idx = 0
@@ -44,8 +44,13 @@ class Episode:
         """The thing the agent holds, or None."""
         return self.world.held
 
+    def frames(self) -> list[bytes]:
+        """The PNG bytes of the recorded frames, painted now (a trial that fails to finish never paints)."""
+        return [s.png() for s in self.scenes]
+
     def _frame(self) -> None:
-        self.frames.append(render_png(self.world) if self.render_enabled else b"")
+        if self.render_enabled:
+            self.scenes.append(scene(self.world))
         n = len(self.images)
         self.images.append(
             {"high_idx": self.high_idx, "image_name": f"{n:09d}.png", "low_idx": len(self.low_actions)}

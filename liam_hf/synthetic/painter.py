@@ -11,6 +11,7 @@ exact for the non-intersecting convex boxes the generator makes and costs a few 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,16 +52,13 @@ class Box:
     shade: bool = True
 
     def corners(self) -> np.ndarray:
-        """The 8 corners, (8, 3)."""
-        k = np.arange(8)
-        return np.stack(
-            [
-                np.where(k & 1, self.x1, self.x0),
-                np.where((k >> 1) & 1, self.y1, self.y0),
-                np.where((k >> 2) & 1, self.z1, self.z0),
-            ],
-            axis=1,
-        ).astype(np.float64)
+        """The 8 corners, (8, 3): corner k has x = x1 if k & 1, y = y1 if k & 2, z = z1 if k & 4."""
+        x0, x1, y0, y1, z0, z1 = self.x0, self.x1, self.y0, self.y1, self.z0, self.z1
+        return np.array(
+            [[x0, y0, z0], [x1, y0, z0], [x0, y1, z0], [x1, y1, z0],
+             [x0, y0, z1], [x1, y0, z1], [x0, y1, z1], [x1, y1, z1]],
+            dtype=np.float64,
+        )  # fmt: skip
 
     def center(self) -> tuple[float, float, float]:
         """The centre point of the box."""
@@ -165,6 +163,8 @@ class Painter:
         self.focal = camera.focal
         self.image = Image.new("RGB", (camera.size, camera.size), background)
         self.draw = ImageDraw.Draw(self.image)
+        self._core = self.draw.draw  # PIL's C drawing object: ImageDraw.polygon(xy, fill=c) is its
+        self._inks: dict[Color, int] = {}  # draw_polygon(xy, draw_ink(c), 1); the ink is looked up once
 
     def to_camera(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera coordinates (N, 3) and pixel coordinates (N, 2) (garbage where behind the camera)."""
@@ -191,7 +191,32 @@ class Painter:
             return
         if (np.abs(px) > 1e5).any():
             px = np.clip(px, -1e5, 1e5)
-        self.draw.polygon([(float(u), float(v)) for u, v in px], fill=color)
+        self._fill(px.ravel().tolist(), color)
+
+    def _fill(self, flat: list[float], color: Color) -> None:
+        """Fill the polygon u0, v0, u1, v1, ... (pixels) with a colour, as ``ImageDraw.polygon`` does."""
+        ink = self._inks.get(color)
+        if ink is None:
+            ink = self._inks[color] = self._core.draw_ink(color)
+        self._core.draw_polygon(flat, ink, 1)
+
+    def _quad(self, z: list[float], px: list[list[float]], idx: Sequence[int], cam: np.ndarray,
+              pxa: np.ndarray, color: Color) -> None:  # fmt: skip
+        """``polygon_cam`` of the corners ``idx`` of a shape whose camera depths ``z`` and pixels ``px`` are
+        given as lists: corners all in front are tested and filled in plain Python (same numbers, same
+        tests), others go through ``polygon_cam`` (clipped at the near plane)."""
+        if not (z[idx[0]] >= NEAR and z[idx[1]] >= NEAR and z[idx[2]] >= NEAR and z[idx[3]] >= NEAR):
+            self.polygon_cam(cam[list(idx)], pxa[list(idx)], color)
+            return
+        a, b, c, d = px[idx[0]], px[idx[1]], px[idx[2]], px[idx[3]]
+        s = self.camera.size
+        us, vs = (a[0], b[0], c[0], d[0]), (a[1], b[1], c[1], d[1])
+        if max(us) < 0 or max(vs) < 0 or min(us) >= s or min(vs) >= s:
+            return
+        flat = [a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1]]
+        if max(abs(x) for x in flat) > 1e5:
+            flat = [min(max(x, -1e5), 1e5) for x in flat]
+        self._fill(flat, color)
 
     def polygon(self, world: np.ndarray, color: Color) -> None:
         """Fill the polygon whose corners are the world points `world` (N, 3)."""
@@ -204,14 +229,15 @@ class Painter:
         if not faces:
             return
         cam, px = self.to_camera(box.corners())
-        if (cam[:, 2] < NEAR).all():
+        z = cam[:, 2].tolist()
+        if max(z) < NEAR:
             return
+        pxl = px.tolist()
         for face in faces:
             color = box.face_colors.get(face, box.color)
             if box.shade:
                 color = _shaded(color, _SHADE[face])
-            idx = list(_FACE_CORNERS[face])
-            self.polygon_cam(cam[idx], px[idx], color)
+            self._quad(z, pxl, _FACE_CORNERS[face], cam, px, color)
 
     def tiles(self, corners: np.ndarray, tiles: list[tuple[tuple[int, int, int, int], Color]]) -> None:
         """Many quads sharing one corner array (the floor checker): one transform for all of them."""
@@ -222,9 +248,9 @@ class Painter:
         s = self.camera.size
         on_screen = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < s) & (lo[:, 1] < s)
         keep = front.any(axis=1) & (on_screen | ~front.all(axis=1))
-        for k in np.flatnonzero(keep):
-            quad = idx[k]
-            self.polygon_cam(cam[quad], px[quad], tiles[k][1])
+        z, pxl = cam[:, 2].tolist(), px.tolist()
+        for k in np.flatnonzero(keep).tolist():
+            self._quad(z, pxl, tiles[k][0], cam, px, tiles[k][1])
 
 
 def projected_bbox(camera: Camera, box: Box) -> list[int] | None:

@@ -9,6 +9,7 @@ world gets the same pixels.
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image
@@ -185,17 +186,41 @@ def _held_overlay(world: World) -> list[tuple[tuple[int, int, int, int], tuple[i
     return [((x2 - pw, y2 - ph, x2, y2), body), ((x2 - pw, y2 - ph, x2, y2 - ph + max(4, ph // 4)), top)]
 
 
+@dataclass(frozen=True)
+class Scene:
+    """What a frame shows, captured from a world (boxes and pose are copies): painting it later gives the
+    pixels the world had then, so the expert records scenes and paints only trials that succeed."""
+
+    fp: FloorPlan
+    camera: Camera
+    groups: list[Group]
+    overlay: list[tuple[tuple[int, int, int, int], tuple[int, int, int]]]
+
+    def image(self) -> Image.Image:
+        """The 300 x 300 RGB frame."""
+        tiles, walls = static_geometry(self.fp)
+        return render_frame(self.camera, tiles, walls, self.groups, self.overlay)
+
+    def png(self) -> bytes:
+        """The frame as the PNG bytes the dataset stores."""
+        buf = io.BytesIO()
+        self.image().save(buf, format="PNG", compress_level=6)
+        return buf.getvalue()
+
+
+def scene(world: World) -> Scene:
+    """The world's current view, to be painted now or later."""
+    return Scene(world.fp, camera(world), _groups(world), _held_overlay(world))
+
+
 def render_image(world: World) -> Image.Image:
     """The agent's view of the world, a 300 x 300 RGB image."""
-    tiles, walls = static_geometry(world.fp)
-    return render_frame(camera(world), tiles, walls, _groups(world), _held_overlay(world))
+    return scene(world).image()
 
 
 def render_png(world: World) -> bytes:
     """``render_image`` as the PNG bytes the dataset stores."""
-    buf = io.BytesIO()
-    render_image(world).save(buf, format="PNG", compress_level=6)
-    return buf.getvalue()
+    return scene(world).png()
 
 
 def thing_box(world: World, t: Thing) -> Box:

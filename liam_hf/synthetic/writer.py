@@ -233,7 +233,7 @@ def _write_trial(split_dir: Path, n: int, fp: FloorPlan, task_type: str, seed: n
     world_seed = int(rng.integers(1 << 31))  # the trial's scene.random_seed: the world's own randomness
     for attempt in range(50):
         try:
-            trial = _try_trial(fp, rng, task_type, render, world_seed)
+            trial = make_trial(fp, rng, task_type, render, world_seed)  # frames painted when written
             break
         except Retry:
             if attempt == 49:
@@ -250,22 +250,8 @@ def _write_trial(split_dir: Path, n: int, fp: FloorPlan, task_type: str, seed: n
     (folder / "raw_images").mkdir(parents=True)
     (folder / "traj_data.json").write_text(json.dumps(data, indent=2, sort_keys=True))
     if render:
-        for im, frame in zip(trial.episode.images, trial.episode.frames, strict=True):
+        for im, frame in zip(trial.episode.images, trial.episode.frames(), strict=True):
             (folder / "raw_images" / im["image_name"]).write_bytes(frame)
-
-
-def _try_trial(
-    fp: FloorPlan, rng: np.random.Generator, task_type: str, render: bool, world_seed: int
-) -> Trial:
-    """A trial, planned first without frames (failed attempts cost none), then replayed with frames."""
-    state = rng.bit_generator.state
-    trial = make_trial(fp, rng, task_type, False, world_seed)
-    if render:
-        end_state = rng.bit_generator.state
-        rng.bit_generator.state = state
-        trial = make_trial(fp, rng, task_type, True, world_seed)
-        assert rng.bit_generator.state == end_state
-    return trial
 
 
 def tree_digest(root: str | os.PathLike) -> str:
