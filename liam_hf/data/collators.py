@@ -6,38 +6,23 @@
   given to the model as episodes of two steps whose first action is the pair's action.
 
 Frames are kept undecoded in the dataset (`Image(decode=False)`) and only the frames a batch needs are
-decoded, so a pair costs two JPEG decodes, not a whole episode.
+decoded (once per process: `liam_hf.data.frames`), so a pair costs two decodes, not a whole episode.
 """
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 
+from liam_hf.data.frames import decode_frame, padded_pixel_values, pixel_values
 from liam_hf.data.labels import action_names
 from liam_hf.processing.processing_liam import PAD_ACTION_ID, STOP_ACTION, action_id
 
 #: Keys of a processor batch that the models' forward passes do not take.
 NON_MODEL_KEYS = ("lengths",)
-
-
-def decode_frame(frame: Any) -> Image.Image:
-    """A frame from a dataset row (decoded PIL image, or {"bytes", "path"} when undecoded) as RGB PIL."""
-    if isinstance(frame, Image.Image):
-        return frame.convert("RGB")
-    if isinstance(frame, dict):
-        if frame.get("bytes"):
-            return Image.open(io.BytesIO(frame["bytes"])).convert("RGB")
-        if frame.get("path"):
-            return Image.open(frame["path"]).convert("RGB")
-    if isinstance(frame, np.ndarray):
-        return Image.fromarray(frame).convert("RGB")
-    raise ValueError(f"cannot read a frame from {type(frame).__name__}")
 
 
 def instruction_of(row: dict[str, Any]) -> list[str]:
@@ -93,15 +78,23 @@ class EpisodeCollator:
             if self.with_labels:
                 kwargs["objects"] = [list(r["objects"][:n]) for r, n in zip(rows, lengths, strict=True)]
         use_cached_images = self.features is not None and self.use_images
+        pixels = None
         if self.use_images and not use_cached_images:
-            kwargs["frames"] = [
-                [decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths, strict=True)
-            ]
+            frames = [list(r["frames"][:n]) for r, n in zip(rows, lengths, strict=True)]
+            if have_actions:  # the actions give the lengths: pixel values from the frame cache
+                for i, (f, n) in enumerate(zip(frames, lengths, strict=True)):
+                    if len(f) != n:
+                        raise ValueError(f"episode {i}: {len(f)} frames for {n} steps")
+                pixels = padded_pixel_values(self.processor, frames)
+            else:
+                kwargs["frames"] = [[decode_frame(f) for f in ep] for ep in frames]
         if self.use_map:
             kwargs["maps"] = [self.maps_of(r, n) for r, n in zip(rows, lengths, strict=True)]
         if not have_actions and "frames" not in kwargs and "maps" not in kwargs:
             raise ValueError("episodes without actions need frames or maps to know their length")
         batch = dict(self.processor(**kwargs))
+        if pixels is not None:
+            batch["pixel_values"] = pixels
         for key in NON_MODEL_KEYS:
             batch.pop(key, None)
         if not self.with_labels:
@@ -122,11 +115,9 @@ class PairCollator:
 
     def __call__(self, samples: list[tuple[dict[str, Any], int]]) -> dict[str, torch.Tensor]:
         """Collate (row, t) samples into the frame pairs (t, t + 1) and the action taken between them."""
-        frames = [[decode_frame(r["frames"][t]), decode_frame(r["frames"][t + 1])] for r, t in samples]
-        pixel_values = self.processor.preprocess_images([f for pair in frames for f in pair])
-        if not isinstance(pixel_values, torch.Tensor):
-            pixel_values = torch.as_tensor(np.asarray(pixel_values))
-        pixel_values = pixel_values.reshape(len(samples), 2, *pixel_values.shape[1:])
+        frames = [f for r, t in samples for f in (r["frames"][t], r["frames"][t + 1])]
+        pixels = pixel_values(self.processor, frames)
+        pixels = pixels.reshape(len(samples), 2, *pixels.shape[1:])
         actions = torch.tensor(
             [
                 [
@@ -138,7 +129,7 @@ class PairCollator:
             dtype=torch.long,
         )
         return {
-            "pixel_values": pixel_values,
+            "pixel_values": pixels,
             "action_ids": actions,
             "step_mask": torch.ones(len(samples), 2, dtype=torch.long),
         }

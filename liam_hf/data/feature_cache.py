@@ -104,25 +104,6 @@ def _to_numpy(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
 
 
-def _decode_frame(frame: Any) -> Any:
-    """Undecoded ``datasets.Image`` values ({"bytes", "path"}) or paths -> RGB PIL images.
-
-    Others unchanged.
-    """
-    if isinstance(frame, (Mapping, str, os.PathLike)):
-        import io
-
-        from PIL import Image
-
-        if isinstance(frame, Mapping):
-            source = io.BytesIO(frame["bytes"]) if frame.get("bytes") else frame["path"]
-        else:
-            source = frame
-        with Image.open(source) as im:
-            return im.convert("RGB")
-    return frame
-
-
 class _Encoder:
     """Runs the duck-typed encoder in no-grad mode (optionally under CPU/GPU autocast), in batches."""
 
@@ -175,10 +156,11 @@ class _Encoder:
     def images(self, frames: list[Any]) -> np.ndarray | None:
         if not frames:
             return None
-        frames = [_decode_frame(f) for f in frames]
+        from liam_hf.data.frames import pixel_values
+
         outs = []
         for i in range(0, len(frames), self.batch_size):
-            pixels = self.processor.preprocess_images(frames[i : i + self.batch_size])
+            pixels = pixel_values(self.processor, frames[i : i + self.batch_size])
             outs.append(_to_numpy(self._run(self.encoder.get_image_features, pixels)))
         return np.concatenate(outs, 0)
 

@@ -203,9 +203,22 @@ class _PlanDataset(torch.utils.data.Dataset):
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         step, micro = divmod(k, self.plan.accumulation)
         units = self.plan.micro_batch(self.start + step, self.rank, micro)
+        fetched = rows_by_index(self.rows, [int(u[0]) if self.pairs else int(u) for u in units])
         if self.pairs:
-            return self.collate([(self.rows[int(i)], int(t)) for i, t in units])
-        return self.collate([self.rows[int(i)] for i in units])
+            return self.collate([(fetched[int(i)], int(t)) for i, t in units])
+        return self.collate([fetched[int(i)] for i in units])
+
+
+def rows_by_index(rows: Any, indices: Sequence[int]) -> dict[int, dict[str, Any]]:
+    """{index: row} of the distinct indices, read in one batch where the rows are a ``datasets.Dataset``.
+
+    One read of 64 rows costs about what two single-row reads cost.
+    """
+    ids = sorted(set(indices))
+    if not hasattr(rows, "column_names") or not ids:
+        return {i: rows[i] for i in ids}
+    columns = rows[ids]
+    return {i: {name: columns[name][j] for name in columns} for j, i in enumerate(ids)}
 
 
 def _stream_micro_batches(
@@ -489,6 +502,9 @@ def _optimizer(cfg: TrainConfig, model: torch.nn.Module, total_steps: int) -> tu
         lr=cfg.learning_rate,
         betas=(cfg.adam_beta1, cfg.adam_beta2),
         eps=cfg.adam_epsilon,
+        # torch's fused kernel (CPU and CUDA): about 5x faster than the per-tensor default on CPU for the
+        # demo's many small tensors
+        fused=all(p.device.type in ("cpu", "cuda") for _, p in trainable),
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, cosine_lambda(total_steps, cfg.warmup_steps, cfg.min_learning_rate / cfg.learning_rate)

@@ -1,0 +1,124 @@
+"""Dataset frames to CLIP pixel values, each frame decoded and preprocessed once per process.
+
+Training and evaluation read the same frames many times (image-action pairs, triple episodes, the feature
+cache, evaluation and its ablations), and decoding a PNG and resizing it costs more than a small CLIP's
+forward pass. The preprocessing is per frame (resize, crop, normalise), so a frame's pixel values served
+from memory are the values ``processor.preprocess_images`` computes for it. Frames are keyed by their
+content (a hash of the PNG / JPEG bytes, or the file's path, size and modification time) and by the
+processor's image transform; the cache stops growing at ``MAX_CACHE_BYTES``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+#: Upper bound of the cached pixel values of one process (bytes); frames beyond it are preprocessed anew.
+MAX_CACHE_BYTES = 2 << 30
+
+
+def decode_frame(frame: Any) -> Image.Image:
+    """A frame from a dataset row (decoded PIL image, or {"bytes", "path"} when undecoded) as RGB PIL."""
+    if isinstance(frame, Image.Image):
+        return frame.convert("RGB")
+    if isinstance(frame, dict):
+        if frame.get("bytes"):
+            return Image.open(io.BytesIO(frame["bytes"])).convert("RGB")
+        if frame.get("path"):
+            return Image.open(frame["path"]).convert("RGB")
+    if isinstance(frame, (str, os.PathLike)):
+        with Image.open(frame) as im:
+            return im.convert("RGB")
+    if isinstance(frame, np.ndarray):
+        return Image.fromarray(frame).convert("RGB")
+    raise ValueError(f"cannot read a frame from {type(frame).__name__}")
+
+
+def frame_key(frame: Any) -> bytes | tuple | None:
+    """What identifies a frame's content: the hash of its bytes, or (path, size, mtime) of its file.
+
+    None for frames already in memory (PIL images, arrays), which are not cached.
+    """
+    path = None
+    if isinstance(frame, dict):
+        if frame.get("bytes"):
+            return hashlib.blake2b(frame["bytes"], digest_size=16).digest()
+        path = frame.get("path")
+    elif isinstance(frame, (str, os.PathLike)):
+        path = frame
+    if not path:
+        return None
+    st = os.stat(path)
+    return (os.path.abspath(path), st.st_size, st.st_mtime_ns)
+
+
+class PixelCache:
+    """Pixel values (3, S, S) per (image transform, frame content), up to ``max_bytes``."""
+
+    def __init__(self, max_bytes: int = MAX_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+        self.items: dict[tuple[str, Any], torch.Tensor] = {}
+
+    def clear(self) -> None:
+        """Forget every cached frame."""
+        self.items.clear()
+        self.nbytes = 0
+
+    def pixels(self, processor: Any, frames: Sequence[Any]) -> torch.Tensor:
+        """``processor.preprocess_images`` of the decoded frames, (N, 3, S, S) float32."""
+        transform = f"{type(processor).__name__}:{processor.image_transform!r}"
+        keys = [frame_key(f) for f in frames]
+        out: list[torch.Tensor | None] = [None if k is None else self.items.get((transform, k)) for k in keys]
+        missing = [i for i, x in enumerate(out) if x is None]
+        if len(missing) == len(frames):  # nothing cached (or no frames): one batch, no copies
+            fresh = _preprocess(processor, [decode_frame(f) for f in frames])
+            self._store(transform, keys, range(len(frames)), fresh)
+            return fresh
+        if missing:
+            fresh = _preprocess(processor, [decode_frame(frames[i]) for i in missing])
+            self._store(transform, keys, missing, fresh)
+            for i, px in zip(missing, fresh, strict=True):
+                out[i] = px
+        return torch.stack(out)  # type: ignore[arg-type]
+
+    def _store(self, transform: str, keys: list, which: Sequence[int], pixels: torch.Tensor) -> None:
+        for i, px in zip(which, pixels, strict=True):
+            if keys[i] is not None and self.nbytes + px.nbytes <= self.max_bytes:
+                self.items[(transform, keys[i])] = px.clone()
+                self.nbytes += px.nbytes
+
+
+def _preprocess(processor: Any, images: list[Image.Image]) -> torch.Tensor:
+    pixels = processor.preprocess_images(images)
+    return pixels if isinstance(pixels, torch.Tensor) else torch.as_tensor(np.asarray(pixels))
+
+
+#: The process's cache (training stages, the feature cache and evaluation share it).
+PIXELS = PixelCache()
+
+
+def pixel_values(processor: Any, frames: Sequence[Any]) -> torch.Tensor:
+    """Pixel values (N, 3, S, S) of dataset frames as ``processor.preprocess_images`` makes them.
+
+    Served from the process's cache where the frame was seen before.
+    """
+    return PIXELS.pixels(processor, frames)
+
+
+def padded_pixel_values(processor: Any, episodes: Sequence[Sequence[Any]]) -> torch.Tensor:
+    """(B, T, 3, S, S) pixel values of episodes' frames, zero-padded to the longest, as the processor pads."""
+    per_episode = [pixel_values(processor, frames) for frames in episodes]
+    steps = max((len(p) for p in per_episode), default=0)
+    shape = per_episode[0].shape[1:] if per_episode else (3, 0, 0)
+    out = torch.zeros((len(per_episode), steps, *shape), dtype=torch.float32)
+    for i, p in enumerate(per_episode):
+        out[i, : len(p)] = p
+    return out

@@ -1,0 +1,85 @@
+"""The frame cache (liam_hf/data/frames.py): pixel values served from memory equal the processor's, for
+single frames, image-action pairs and whole episodes, and the cache stops at its size bound."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from training_utils import synthetic_root, tiny_train_config
+
+from liam_hf.data.collators import EpisodeCollator, PairCollator, decode_frame
+from liam_hf.data.frames import PIXELS, PixelCache, frame_key
+from liam_hf.data.rows import load_rows
+from liam_hf.training.trainer import build_model, rows_by_index
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = synthetic_root(tmp_path_factory)
+    cfg = tiny_train_config(root, tmp_path_factory.mktemp("run"))
+    _, processor = build_model(cfg)
+    return processor, load_rows(str(root), "train", max_episodes=3)
+
+
+def _png(color: tuple[int, int, int]) -> dict:
+    buf = io.BytesIO()
+    Image.new("RGB", (40, 30), color).save(buf, format="PNG")
+    return {"bytes": buf.getvalue(), "path": None}
+
+
+def test_cached_pixels_equal_the_processors(data) -> None:
+    processor, rows = data
+    frames = list(rows[0]["frames"][:5])
+    expected = processor.preprocess_images([decode_frame(f) for f in frames])
+    cache = PixelCache()
+    first = cache.pixels(processor, frames)
+    assert len(cache.items) == 5
+    again = cache.pixels(processor, frames[2:] + frames[:2])  # all from memory, in the order asked
+    assert torch.equal(first, expected)
+    assert torch.equal(again, torch.cat([expected[2:], expected[:2]]))
+    mixed = cache.pixels(processor, [frames[0], _png((1, 2, 3)), np.zeros((30, 40, 3), np.uint8)])
+    assert torch.equal(mixed[0], expected[0]) and len(cache.items) == 6  # arrays are not cached
+    assert torch.equal(mixed[2], processor.preprocess_images([Image.new("RGB", (40, 30))])[0])
+
+
+def test_same_bytes_same_key_and_the_size_bound(data) -> None:
+    processor, _ = data
+    assert frame_key(_png((9, 9, 9))) == frame_key(_png((9, 9, 9))) != frame_key(_png((9, 9, 8)))
+    assert frame_key(np.zeros((2, 2, 3), np.uint8)) is None
+    small = PixelCache(max_bytes=1)
+    small.pixels(processor, [_png((5, 5, 5))])
+    assert small.items == {} and small.nbytes == 0
+
+
+def test_collators_with_the_cache_equal_the_processor(data) -> None:
+    """Episodes and pairs from cached frames equal what the processor makes from the decoded frames."""
+    processor, rows = data
+    rows = [rows[i] for i in range(len(rows))]
+    PIXELS.clear()
+    batch = EpisodeCollator(processor, map_object_classes=(), max_frames=8)(rows)
+    lengths = [min(8, len(r["actions"])) for r in rows]
+    direct = processor(
+        instructions=[[r["goal"], *r["instructions"]] for r in rows],
+        frames=[[decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths)],
+        actions=[list(r["actions"][:n]) for r, n in zip(rows, lengths)],
+        objects=[list(r["objects"][:n]) for r, n in zip(rows, lengths)],
+        return_tensors="pt",
+    )
+    assert torch.equal(batch["pixel_values"], direct["pixel_values"])
+    assert torch.equal(batch["action_ids"], direct["action_ids"])
+    pairs = PairCollator(processor)([(rows[0], 1), (rows[1], 0)])
+    want = processor.preprocess_images([decode_frame(rows[0]["frames"][t]) for t in (1, 2)])
+    assert torch.equal(pairs["pixel_values"][0], want)
+    short = {**rows[0], "frames": rows[0]["frames"][:3]}
+    with pytest.raises(ValueError, match="episode 0: 3 frames for 8 steps"):
+        EpisodeCollator(processor, map_object_classes=(), max_frames=8)([short])
+
+
+def test_rows_by_index_reads_each_row_once_in_one_batch(data) -> None:
+    _, rows = data
+    got = rows_by_index(rows, [2, 0, 2])
+    assert sorted(got) == [0, 2] and got[2] == rows[2] and got[0] == rows[0]
