@@ -282,6 +282,23 @@ def test_a_traj_data_dict_plays_like_its_folder(world_data: Path) -> None:
         a.reset(options={"trial": trial, "seed": 1})
 
 
+def test_a_goal_that_holds_at_the_start_is_reported(world_data: Path) -> None:
+    """A trial whose goal another instance already satisfies (ALFRED's sampler refuses such tasks) says so
+    in info at reset; the generated trials of the fixture say it of none."""
+    env = SyntheticAlfredEnv(layouts_dir=world_data / "layouts", render_mode=None)
+    for trial in _trials(world_data):
+        assert env.reset(options={"trial": trial})[1]["goal_met_at_start"] is False
+    trial = next(t for t in _trials(world_data) if t.parent.name.startswith("pick_and_place_simple"))
+    traj = json.loads((trial / "traj_data.json").read_text())
+    env.reset(options={"trial": traj})
+    world = env._episode.world
+    target = next(t for t in world.things if t.cls == traj["pddl_params"]["object_target"])
+    traj["pddl_params"]["parent_target"] = world.fp.recep(target.parent).cls  # where it already is
+    _, info = env.reset(options={"trial": traj})
+    assert info["goal_met_at_start"] is True and info["success"] is True
+    assert env.step({"action": "<<stop>>"})[4]["goal_met_at_start"] is True
+
+
 def test_observations_and_actions_fit_the_declared_spaces(world_data: Path) -> None:
     env = SyntheticAlfredEnv(_trials(world_data)[0], map_object_classes=("Fridge",))
     obs, _ = env.reset(seed=0)

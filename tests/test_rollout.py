@@ -158,6 +158,14 @@ def test_success_metrics_follow_alfreds_definitions():
     assert records[1].path_length == 40  # <<stop>> is not counted
 
 
+def test_episodes_whose_goal_held_at_the_start_are_counted_and_left_out_of_sr_star():
+    trivial = record(10, 0, True, 1, 1)
+    trivial.goal_met_at_start = True
+    m = success_metrics([trivial, record(10, 10, True, 2, 2), record(10, 5, False, 0, 2)])
+    assert m["success_rate"] == pytest.approx(2 / 3) and m["goal_met_at_start"] == 1
+    assert m["success_rate_goal_unmet_at_start"] == pytest.approx(1 / 2)
+
+
 # --- the loop with the baseline policies -----------------------------------------------------------
 
 
@@ -280,7 +288,8 @@ def test_rollouts_json_schema_and_table(tmp_path):
     episode = entry["episodes"][0]
     assert set(episode) == {
         "trial_id", "task_id", "task_type", "split", "policy", "actions", "objects", "failures",
-        "goal_conditions_met", "goal_conditions_total", "success", "path_length", "expert_length", "end",
+        "goal_conditions_met", "goal_conditions_total", "success", "goal_met_at_start", "path_length",
+        "expert_length", "end",
     }  # fmt: skip
     assert len(episode["actions"]) == len(episode["objects"]) and episode["actions"][-1] == "<<stop>>"
     assert episode["objects"][2] == "Apple" and episode["objects"][0] is None

@@ -7,7 +7,10 @@ episode becomes an `EpisodeRecord`; `success_metrics` aggregates them as ALFRED'
 - success rate (SR): the share of episodes whose goal is satisfied when the episode ends;
 - goal-condition rate (GC): goal conditions met over goal conditions in total, summed over episodes;
 - path-length-weighted SR and GC: each episode's score times `L* / max(L*, L)` (L* the expert's number of
-  low actions, L the agent's), weighted by L* and divided by the sum of L*.
+  low actions, L the agent's), weighted by L* and divided by the sum of L*;
+- episodes whose goal already held at the start (`goal_met_at_start`: a generated trial whose goal another
+  instance satisfies, which ALFRED's sampler refuses) are counted, and the SR without them is reported
+  beside the SR of all episodes (`success_rate_goal_unmet_at_start`).
 
 L counts the actions the agent executed, failed ones included, `<<stop>>` not counted (as ALFRED's `t`).
 An episode ends at `<<stop>>`, after the environment's failure limit (10) or step limit (1,000), or when
@@ -26,6 +29,7 @@ and each episode (`EpisodeRecord.to_json`):
      "objects": [str | null, ...],           # the object class of each action (null: no interaction)
      "failures": [{"step": int, "action": str, "object": str | null, "reason": str}, ...],
      "goal_conditions_met": int, "goal_conditions_total": int, "success": bool,
+     "goal_met_at_start": bool,              # every goal condition held before the first action
      "path_length": int,                     # L: executed actions, failures included, "<<stop>>" excluded
      "expert_length": int,                   # L*: the expert's actions, "<<stop>>" excluded
      "end": "stop" | "failures" | "max_steps" | "model_context"}
@@ -59,6 +63,7 @@ END_REASONS = ("stop", "failures", "max_steps", "model_context")
 #: Keys of the environment's `info` the loop reads (liam_hf.synthetic's SyntheticAlfredEnv).
 INFO_OK, INFO_ERROR, INFO_FAILURES = "action_success", "error", "failures"
 INFO_MET, INFO_TOTAL, INFO_SUCCESS = "goal_conditions_met", "goal_conditions_total", "success"
+INFO_MET_AT_START = "goal_met_at_start"
 
 
 @dataclass
@@ -77,6 +82,7 @@ class EpisodeRecord:
     goal_conditions_met: int = 0
     goal_conditions_total: int = 0
     success: bool = False
+    goal_met_at_start: bool = False
     end: str = ""
 
     @property
@@ -105,6 +111,7 @@ def _rates(records: Sequence[EpisodeRecord]) -> dict[str, float]:
     n = len(records)
     weight = sum(r.expert_length for r in records)
     total = sum(r.goal_conditions_total for r in records)
+    unmet = [r for r in records if not r.goal_met_at_start]
     return {
         "num_episodes": n,
         "success_rate": sum(r.success for r in records) / n if n else 0.0,
@@ -119,6 +126,8 @@ def _rates(records: Sequence[EpisodeRecord]) -> dict[str, float]:
             if weight
             else 0.0
         ),
+        "goal_met_at_start": sum(r.goal_met_at_start for r in records),
+        "success_rate_goal_unmet_at_start": (sum(r.success for r in unmet) / len(unmet) if unmet else 0.0),
         "mean_path_length": sum(r.path_length for r in records) / n if n else 0.0,
         "mean_expert_length": weight / n if n else 0.0,
     }
@@ -176,9 +185,11 @@ def _run_batch(
         for t in trials
     ]
     # the last batch may be smaller than the pool of environments: its trials take the first ones
-    observations = [
-        env.reset(seed=seed, options={"trial": t.env_trial})[0] for env, t in zip(envs, trials, strict=False)
-    ]
+    observations = []
+    for env, t, record in zip(envs, trials, records, strict=False):
+        observation, info = env.reset(seed=seed, options={"trial": t.env_trial})
+        observations.append(observation)
+        record.goal_met_at_start = bool(info.get(INFO_MET_AT_START, False))
     policy.start(trials, observations)
     running = list(range(len(trials)))
     step = 0
@@ -257,19 +268,22 @@ def rollout_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str
     for split, by_policy in results.items():
         policies = list(by_policy)
         first = by_policy[policies[0]]["metrics"]
+        met_at_start = first.get("goal_met_at_start", 0)
         lines += [
             (
-                f"**{split}** ({first['num_episodes']} episodes; SR = success rate, GC = goal-condition "
-                "rate, PLW = path-length weighted, in %)"
+                f"**{split}** ({first['num_episodes']} episodes, {met_at_start} of them with the goal already "
+                "met at the start; SR = success rate, SR* = SR of the others, GC = goal-condition rate, "
+                "PLW = path-length weighted, in %)"
             ),
             "",
-            "| policy | SR | GC | PLW SR | PLW GC | path length (expert) |",
-            "|---|---:|---:|---:|---:|---:|",
+            "| policy | SR | SR* | GC | PLW SR | PLW GC | path length (expert) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
         ]
         for name in policies:
             m = by_policy[name]["metrics"]
             lines.append(
-                f"| {name} | {_pct(m['success_rate'])} | {_pct(m['goal_condition_rate'])} | "
+                f"| {name} | {_pct(m['success_rate'])} | {_pct(m.get('success_rate_goal_unmet_at_start', 0))} | "
+                f"{_pct(m['goal_condition_rate'])} | "
                 f"{_pct(m['plw_success_rate'])} | {_pct(m['plw_goal_condition_rate'])} | "
                 f"{m['mean_path_length']:.1f} ({m['mean_expert_length']:.1f}) |"
             )

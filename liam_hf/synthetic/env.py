@@ -77,7 +77,9 @@ class SyntheticAlfredEnv(gym.Env):
     (bool), ``error`` (why it failed, else None), ``failures``, ``steps`` (calls to ``step``), ``path_length``
     (actions taken, stop excluded), ``expert_length`` (the trial's expert actions), ``goal_conditions_met``,
     ``goal_conditions_total``, ``success`` (all conditions met now; the episode's success is its value at the
-    last step), ``task_type``, ``task_id``.
+    last step), ``goal_met_at_start`` (every goal condition already held when the episode began: a generated
+    trial whose goal another instance already satisfies, which ALFRED's sampler would refuse; rollouts count
+    and report these), ``task_type``, ``task_id``.
 
     Bad input (an unknown action, an object class outside the vocabulary, a step before ``reset`` or after
     the episode ended) raises ``ValueError`` / ``RuntimeError`` naming it, before anything changes.
@@ -304,6 +306,8 @@ class _Episode:
             "error": None,
         }
         self._draw()
+        met, total = goal_conditions(self.task_type, self.world, self.pddl)
+        self.goal_met_at_start = met == total
 
     def _draw(self) -> None:
         w = self.world
@@ -334,6 +338,7 @@ class _Episode:
             "goal_conditions_met": met,
             "goal_conditions_total": total,
             "success": met == total,
+            "goal_met_at_start": self.goal_met_at_start,
             "task_type": self.task_type,
             "task_id": self.task_id,
         }
