@@ -283,8 +283,10 @@ def test_a_traj_data_dict_plays_like_its_folder(world_data: Path) -> None:
 
 
 def test_a_goal_that_holds_at_the_start_is_reported(world_data: Path) -> None:
-    """A trial whose goal another instance already satisfies (ALFRED's sampler refuses such tasks) says so
-    in info at reset; the generated trials of the fixture say it of none."""
+    """A trial whose goal another instance already satisfies says so in info at reset.
+
+    ALFRED's sampler refuses such tasks; the generated trials of the fixture have none.
+    """
     env = SyntheticAlfredEnv(layouts_dir=world_data / "layouts", render_mode=None)
     for trial in _trials(world_data):
         assert env.reset(options={"trial": trial})[1]["goal_met_at_start"] is False

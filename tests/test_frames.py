@@ -1,5 +1,7 @@
-"""The frame cache (liam_hf/data/frames.py): pixel values served from memory equal the processor's, for
-single frames, image-action pairs and whole episodes, and the cache stops at its size bound."""
+"""The frame cache (liam_hf/data/frames.py): pixel values served from memory equal the processor's.
+
+For single frames, image-action pairs and whole episodes; the cache stops at its size bound.
+"""
 
 from __future__ import annotations
 
@@ -64,9 +66,9 @@ def test_collators_with_the_cache_equal_the_processor(data) -> None:
     lengths = [min(8, len(r["actions"])) for r in rows]
     direct = processor(
         instructions=[[r["goal"], *r["instructions"]] for r in rows],
-        frames=[[decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths)],
-        actions=[list(r["actions"][:n]) for r, n in zip(rows, lengths)],
-        objects=[list(r["objects"][:n]) for r, n in zip(rows, lengths)],
+        frames=[[decode_frame(f) for f in r["frames"][:n]] for r, n in zip(rows, lengths, strict=True)],
+        actions=[list(r["actions"][:n]) for r, n in zip(rows, lengths, strict=True)],
+        objects=[list(r["objects"][:n]) for r, n in zip(rows, lengths, strict=True)],
         return_tensors="pt",
     )
     assert torch.equal(batch["pixel_values"], direct["pixel_values"])

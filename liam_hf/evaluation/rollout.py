@@ -271,9 +271,9 @@ def rollout_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str
         met_at_start = first.get("goal_met_at_start", 0)
         lines += [
             (
-                f"**{split}** ({first['num_episodes']} episodes, {met_at_start} of them with the goal already "
-                "met at the start; SR = success rate, SR* = SR of the others, GC = goal-condition rate, "
-                "PLW = path-length weighted, in %)"
+                f"**{split}** ({first['num_episodes']} episodes, {met_at_start} of them with the goal "
+                "already met at the start; SR = success rate, SR* = SR of the others, GC = goal-condition "
+                "rate, PLW = path-length weighted, in %)"
             ),
             "",
             "| policy | SR | SR* | GC | PLW SR | PLW GC | path length (expert) |",
@@ -282,8 +282,8 @@ def rollout_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str
         for name in policies:
             m = by_policy[name]["metrics"]
             lines.append(
-                f"| {name} | {_pct(m['success_rate'])} | {_pct(m.get('success_rate_goal_unmet_at_start', 0))} | "
-                f"{_pct(m['goal_condition_rate'])} | "
+                f"| {name} | {_pct(m['success_rate'])} | "
+                f"{_pct(m.get('success_rate_goal_unmet_at_start', 0))} | {_pct(m['goal_condition_rate'])} | "
                 f"{_pct(m['plw_success_rate'])} | {_pct(m['plw_goal_condition_rate'])} | "
                 f"{m['mean_path_length']:.1f} ({m['mean_expert_length']:.1f}) |"
             )

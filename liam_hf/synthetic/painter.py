@@ -202,9 +202,11 @@ class Painter:
 
     def _quad(self, z: list[float], px: list[list[float]], idx: Sequence[int], cam: np.ndarray,
               pxa: np.ndarray, color: Color) -> None:  # fmt: skip
-        """``polygon_cam`` of the corners ``idx`` of a shape whose camera depths ``z`` and pixels ``px`` are
-        given as lists: corners all in front are tested and filled in plain Python (same numbers, same
-        tests), others go through ``polygon_cam`` (clipped at the near plane)."""
+        """``polygon_cam`` of the corners ``idx`` of a shape whose depths ``z`` and pixels ``px`` are lists.
+
+        Corners all in front are tested and filled in plain Python (the same numbers and tests), others go
+        through ``polygon_cam`` (clipped at the near plane).
+        """
         if not (z[idx[0]] >= NEAR and z[idx[1]] >= NEAR and z[idx[2]] >= NEAR and z[idx[3]] >= NEAR):
             self.polygon_cam(cam[list(idx)], pxa[list(idx)], color)
             return

@@ -188,8 +188,11 @@ def _held_overlay(world: World) -> list[tuple[tuple[int, int, int, int], tuple[i
 
 @dataclass(frozen=True)
 class Scene:
-    """What a frame shows, captured from a world (boxes and pose are copies): painting it later gives the
-    pixels the world had then, so the expert records scenes and paints only trials that succeed."""
+    """What a frame shows, captured from a world (boxes and pose are copies).
+
+    Painting it later gives the pixels the world had then, so the expert records scenes and the writer
+    paints only the trials that succeed.
+    """
 
     fp: FloorPlan
     camera: Camera
