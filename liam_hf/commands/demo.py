@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -254,11 +255,27 @@ def _results_markdown(
     return table
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its finished children (the generator's workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), its logical core count and the flags that decide bf16."""
+    info = Path("/proc/cpuinfo")
+    text = info.read_text() if info.exists() else ""
+    name = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?")
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    marks = [f for f in ("avx512f", "amx_bf16", "avx512_bf16") if f in flags]
+    return f"{name}, {os.cpu_count()} logical cores, flags: {' '.join(marks) or 'none of avx512f/amx/bf16'}"
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run the demo; returns the results dict (also written to <out>/results/results.json)."""
     from liam_hf.precision import decide_precision, default_device_type
 
-    t0 = time.perf_counter()
+    t0, cpu0, load0 = time.perf_counter(), _cpu_seconds(), round(os.getloadavg()[0], 2)
     out = Path(cfg.out)
     data = out / "data"
     timings: dict[str, float] = {}
@@ -268,9 +285,14 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         f"({why})"
     )
 
+    cpu_times: dict[str, float] = {}
+    cpu_mark = [_cpu_seconds()]
+
     def lap(name: str, start: float) -> None:
         timings[name] = round(time.perf_counter() - start, 1)
-        print(f"[demo] {name}: {timings[name]:.1f} s", flush=True)
+        now = _cpu_seconds()
+        cpu_times[name], cpu_mark[0] = round(now - cpu_mark[0], 1), now
+        print(f"[demo] {name}: {timings[name]:.1f} s (CPU {cpu_times[name]:.1f} s)", flush=True)
 
     t = time.perf_counter()
     _synthetic_data(cfg, data)
@@ -292,6 +314,12 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     summary = {
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "timings_s": timings,
+        # CPU seconds of this process and its workers per step, and the load the machine had: on a shared
+        # machine the wall times above depend on what else runs
+        "cpu_time_s": round(_cpu_seconds() - cpu0, 1),
+        "cpu_timings_s": cpu_times,
+        "load_average_start_end": [load0, round(os.getloadavg()[0], 2)],
+        "cpu": cpu_model(),
         "matching_valid_seen": matching,
         "beats_every_baseline": beats,
         "margin_over_best_baseline_points": baseline_margins(results),
@@ -306,6 +334,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     print(table)
     print(f"beats every action-history baseline (accuracy and macro-F1): {json.dumps(beats)}")
     print(f"margin over the best baseline, points: {json.dumps(summary['margin_over_best_baseline_points'])}")
-    print(f"demo wall time: {summary['wall_time_s']:.1f} s; outputs in {out}")
+    print(
+        f"demo wall time: {summary['wall_time_s']:.1f} s (CPU {summary['cpu_time_s']:.1f} s, load average "
+        f"{load0} at the start; {summary['cpu']}); outputs in {out}"
+    )
     results["demo"] = summary
     return results
