@@ -108,7 +108,9 @@ def run(sections: list[str], quick: bool) -> dict[str, Any]:
     lengths = sample_lengths(real_lengths, s["episodes"])
     steps = {
         "precision": lambda: precision_section(5),
-        "train_step": lambda: train_step.measure(lengths, s["repeats"], lengths[: s["raw_episodes"]], 2),
+        "train_step": lambda: train_step.measure(
+            lengths, s["repeats"], lengths[: s["raw_episodes"]], 2, cpu_recipe=not quick
+        ),
         "agent": lambda: agent.measure(AGENT_LENGTHS, s["agent_repeats"], s["agent_steps"]),
         "feature_extraction": lambda: features.measure(s["feature_trials"], s["repeats"]),
         "data": lambda: data.measure(s["data_episodes"], len(lengths) / record["train_step"]["step_seconds"]),

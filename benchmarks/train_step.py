@@ -237,10 +237,70 @@ def measure(
     }
 
 
-if __name__ == "__main__":  # python -m benchmarks.train_step: the CPU-recipe comparison alone
+#: Operators whose FLOPs FlopCounterMode counts; the profile sums the rest as "other".
+COUNTED_OPS = {"aten::mm": "matmul", "aten::addmm": "matmul", "aten::bmm": "matmul",
+               "aten::mkldnn_convolution": "conv", "aten::convolution_backward": "conv"}  # fmt: skip
+
+
+def self_seconds(step: Callable[[], float]) -> dict[str, float]:
+    """Self CPU seconds per operator of one call of `step` under torch.profiler (after one warm-up call)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        step()
+    return {e.key: e.self_cpu_time_total / 1e6 for e in prof.key_averages()}
+
+
+def kind_totals(times: dict[str, float]) -> dict[str, float]:
+    """Seconds of all operators, of the matmuls, of the convolutions and of the rest."""
+    kinds = {
+        kind: sum(v for k, v in times.items() if COUNTED_OPS.get(k) == kind) for kind in ("matmul", "conv")
+    }
+    total = sum(times.values())
+    return {"all": total, **kinds, "other": total - sum(kinds.values())}
+
+
+KIND_LABELS = {"all": "all operators", "matmul": "matmul (mm, addmm, bmm)", "conv": "convolution (fwd, bwd)",
+               "other": "other: elementwise, dropout RNG, copies, softmax, pool, AdamW"}  # fmt: skip
+
+
+def profile_markdown(lengths: list[int], rows: int = 14) -> str:
+    """The full-size step's profile with the plain NCHW map encoder and with this one, as a Markdown table."""
+    model = full_size_model()
+    step = step_fn(model, episode_batch(model, lengths))
+    before, after = self_seconds(plain_step(model, step)), self_seconds(step)
+    lines = ["| operator | plain NCHW encoder, s | this encoder, s |", "|---|---:|---:|"]
+    for name in sorted(before, key=lambda k: -max(before[k], after.get(k, 0.0)))[:rows]:
+        lines.append(f"| `{name}` | {before[name]:.2f} | {after.get(name, 0.0):.2f} |")
+    kb, ka = kind_totals(before), kind_totals(after)
+    for kind, label in KIND_LABELS.items():
+        lines.append(f"| **{label}** | {kb[kind]:.2f} ({kb[kind] / kb['all']:.0%}) | {ka[kind]:.2f} "
+                     f"({ka[kind] / ka['all']:.0%}) |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m benchmarks.train_step --cpu-recipe | --profile`: one part of the train_step section."""
+    import argparse
     import json
 
     from benchmarks.common import alfred_train_lengths, cpu_description, sample_lengths
 
-    recipe = cpu_recipe_steps(sample_lengths(alfred_train_lengths(), 16), 3)
-    print(json.dumps({"machine": cpu_description(), **recipe}, indent=2))
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--cpu-recipe", action="store_true", help="the width-128 step, plain vs this encoder")
+    parser.add_argument("--profile", action="store_true", help="torch.profiler table of the full-size step")
+    parser.add_argument("--episodes", type=int, default=16, help="episodes (ALFRED lengths, seed 0)")
+    args = parser.parse_args(argv)
+    lengths = sample_lengths(alfred_train_lengths(), args.episodes)
+    print(json.dumps(cpu_description()))
+    if args.cpu_recipe:
+        print(json.dumps(cpu_recipe_steps(lengths, 3), indent=2))
+    if args.profile:
+        print(profile_markdown(lengths))
+    print(json.dumps({"load_average_1min_after": cpu_description()["load_average_1min"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
