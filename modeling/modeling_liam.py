@@ -299,7 +299,10 @@ class LiamMapEncoder(nn.Module):
     def _pooled(self, maps: torch.Tensor) -> torch.Tensor:
         """(n, C, 60, 60) maps -> (n, 32, 30, 30) pooled features (NCHW), the convolutional part."""
         x = maps.contiguous(memory_format=torch.channels_last)
-        return _GeluMaxPool.apply(self.conv2(self._conv_act(self.conv1, x))).contiguous()
+        x = self.conv2(self._conv_act(self.conv1, x))
+        if torch.is_grad_enabled() and x.requires_grad:  # training: the backward on the pooled positions
+            return _GeluMaxPool.apply(x).contiguous()
+        return self.pool(self.act(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)).contiguous()
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
         """(N, C, 60, 60) maps -> (N, hidden).

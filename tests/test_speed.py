@@ -52,7 +52,9 @@ def test_map_encoder_equals_the_plain_nchw_computation() -> None:
         out.backward(grad)
         return [out.detach()] + [p.grad for p in encoder.parameters()]
 
-    for plain, fast in zip(outputs(False), outputs(True), strict=True):
+    reference = outputs(False)
+    for plain, fast in zip(reference, outputs(True), strict=True):
         torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5 * float(plain.abs().max()))
-    with torch.no_grad():
-        assert encoder(maps[:1]).shape == (1, encoder.proj.out_features)
+    with torch.no_grad():  # inference takes the plain pool (no indices kept)
+        torch.testing.assert_close(encoder(maps), reference[0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(encoder(maps[:1]), reference[0][:1], rtol=1e-5, atol=1e-6)
