@@ -18,16 +18,12 @@ import numpy as np
 import torch
 
 from liam_hf.data.frames import decode_frame, padded_pixel_values, pixel_values
+from liam_hf.data.instructions import instruction_of
 from liam_hf.data.labels import action_names
 from liam_hf.processing.processing_liam import PAD_ACTION_ID, STOP_ACTION, action_id
 
 #: Keys of a processor batch that the models' forward passes do not take.
 NON_MODEL_KEYS = ("lengths",)
-
-
-def instruction_of(row: dict[str, Any]) -> list[str]:
-    """Goal sentence first, then the step instructions (docs/design.md 1.1)."""
-    return [row["goal"], *row["instructions"]]
 
 
 def episode_length(row: dict[str, Any], max_frames: int | None = None) -> int:

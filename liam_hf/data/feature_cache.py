@@ -35,6 +35,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from liam_hf.data.atomic import atomic_directory
+from liam_hf.data.instructions import instruction_of
 from liam_hf.data.text_cache import padded_text
 from liam_hf.processing.processing_liam import GRANULARITIES
 
@@ -74,10 +75,6 @@ def processor_settings(processor: Any) -> dict[str, Any]:
         "clip_model_name",
     )
     return {k: getattr(processor, k) for k in keys if hasattr(processor, k)}
-
-
-def _instruction(row: Mapping[str, Any]) -> list[str]:
-    return [row["goal"], *row["instructions"]]
 
 
 def _frame_bytes(frame: Any) -> bytes:
@@ -138,7 +135,7 @@ class _Encoder:
     def text(self, row: Mapping[str, Any]) -> np.ndarray:
         if self.text_lookup is not None:
             return self.text_lookup.text(row)
-        ids = self.processor.tokenize_instruction(_instruction(row), self.granularity)
+        ids = self.processor.tokenize_instruction(instruction_of(row), self.granularity)
         outs = []
         for i in range(0, ids.shape[0], self.batch_size):
             chunk = ids[i : i + self.batch_size]
@@ -195,7 +192,7 @@ def _cache_rows(
 
 def _digest_with(row: Mapping[str, Any], frame_hashes: list[bytes] | None) -> str:
     """content_digest of a row whose frame hashes are known (the trial's, computed once)."""
-    digest = hashlib.sha256(json.dumps(_instruction(row), ensure_ascii=False).encode())
+    digest = hashlib.sha256(json.dumps(instruction_of(row), ensure_ascii=False).encode())
     for h in frame_hashes or []:
         digest.update(h)
     return digest.hexdigest()

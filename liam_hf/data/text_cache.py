@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from liam_hf.data.instructions import instruction_of
+
 INFO_FILE = "text_cache.json"
 FORMAT_VERSION = 1
 SHARD_PREFIX = "shard-"
@@ -226,11 +228,6 @@ def encode_missing(
             store.add(np.concatenate(pending_ids), np.concatenate(pending))
             pending_ids, pending = [], []
     return len(todo)
-
-
-def instruction_of(row: Mapping[str, Any]) -> list[str]:
-    """Goal sentence first, then the step instructions."""
-    return [row["goal"], *row["instructions"]]
 
 
 def distinct_units(rows: Iterable[Mapping[str, Any]], processor: Any, granularity: str) -> list[str]:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from liam_hf.data.collators import decode_frame
+from liam_hf.data.frames import decode_frame
 from liam_hf.evaluation.evaluate import teacher_forced_predictions
 from liam_hf.evaluation.metrics import action_metrics
 

@@ -301,7 +301,8 @@ def _predict_rows(
     agent: Any, rows: Any, classes: tuple[str, ...], cfg: PredictConfig, split: str
 ) -> dict[str, list[tuple[str, str]]]:
     """{key: [(action, object), ...]} of each row, the agent's own actions fed back (see `predict`)."""
-    from liam_hf.data.collators import decode_frame, instruction_of
+    from liam_hf.data.frames import decode_frame
+    from liam_hf.data.instructions import instruction_of
     from liam_hf.data.maps import semantic_maps
     from liam_hf.processing.processing_liam import STOP_ACTION
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from liam_hf.data.instructions import instruction_of
 from liam_hf.evaluation.baselines import HistoryBaseline
 from liam_hf.processing.processing_liam import (
     ACTIONS,
@@ -31,8 +32,9 @@ from liam_hf.processing.processing_liam import (
     action_id,
 )
 
-#: Observation keys the policies read (the environment's observation dictionary).
-OBS_FRAME, OBS_MAP, OBS_GOAL, OBS_STEPS = "rgb", "semantic_map", "goal", "instructions"
+#: Observation keys the policies read (the environment's observation dictionary); the instruction lies
+#: under a row's keys, read by `instruction_of`.
+OBS_FRAME, OBS_MAP = "rgb", "semantic_map"
 
 
 @dataclass(frozen=True)
@@ -69,11 +71,6 @@ class Trial:
     def expert_length(self) -> int:
         """ALFRED's path-length weight: the expert's low actions, `<<stop>>` not counted."""
         return sum(a != STOP_ACTION for a in self.expert_actions)
-
-
-def instruction_of(observation: Mapping[str, Any]) -> list[str]:
-    """Goal sentence, then the step sentences, of an observation."""
-    return [observation[OBS_GOAL], *observation[OBS_STEPS]]
 
 
 class BatchPolicy:
@@ -252,5 +249,4 @@ __all__ = [
     "LiamPolicy",
     "RandomPolicy",
     "Trial",
-    "instruction_of",
 ]
