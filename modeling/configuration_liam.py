@@ -13,15 +13,12 @@ from typing import Any
 from transformers import PretrainedConfig
 
 from .vocabulary_liam import (
-    ACTIONS,
     INTERACTION_ACTIONS,
     LANGUAGE_GRANULARITIES,
     NO_OBJECT,
-    OBJECTS,
     PAD_ACTION,
     STOP_ACTION,
-    check_action_vocabulary,
-    check_object_vocabulary,
+    checked_vocabularies,
 )
 
 OBJECT_LOSS_STEPS = ("interaction", "all")
@@ -274,10 +271,7 @@ def _vocabularies(
     label2id = kwargs.pop("label2id", None)
     if action_names is None and id2label:
         action_names = [id2label[key] for key in sorted(id2label, key=int)]
-    actions = list(ACTIONS if action_names is None else action_names)
-    objects = list(OBJECTS if object_names is None else object_names)
-    check_action_vocabulary(actions, "LiamConfig")
-    check_object_vocabulary(objects, "LiamConfig")
+    actions, objects = checked_vocabularies(action_names, object_names, "LiamConfig")
     if interaction_actions is None:
         interaction_actions = [name for name in INTERACTION_ACTIONS if name in actions]
     interactions = list(interaction_actions)

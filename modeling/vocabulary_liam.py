@@ -4,10 +4,13 @@ The one home of the ALFRED action and object lists, the special actions, the lab
 language granularities. `LiamConfig` carries the vocabularies of a model (saved in config.json), the
 processor carries the same lists in its saved settings, and both default to the ones here; every count
 and special id is derived from the names. Copied beside saved weights as remote code (it is imported by
-both `configuration_liam.py` and `processing_liam.py`), so it holds constants only and imports nothing.
+both `configuration_liam.py` and `processing_liam.py`), so it holds only constants and their checks, and
+imports only the standard library.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 #: The end-of-episode action and the padding action; the action vocabulary ends with them, pad last.
 STOP_ACTION = "<<stop>>"
@@ -87,3 +90,18 @@ def check_object_vocabulary(object_names: tuple[str, ...] | list[str], where: st
         raise ValueError(f"{where}: object_names must be distinct strings; got {names}")
     if not names or names[0] != NO_OBJECT:
         raise ValueError(f"{where}: object_names must start with {NO_OBJECT!r}; got {names[:1]}")
+
+
+def checked_vocabularies(
+    action_names: Sequence[str] | None, object_names: Sequence[str] | None, where: str
+) -> tuple[list[str], list[str]]:
+    """The action and object lists of a model or processor (ALFRED's where None), checked.
+
+    `LiamConfig` and `LiamProcessor` both read their vocabularies through here, so they default and fail
+    alike; `where` names the owner in the error.
+    """
+    actions = list(ACTIONS if action_names is None else action_names)
+    objects = list(OBJECTS if object_names is None else object_names)
+    check_action_vocabulary(actions, where)
+    check_object_vocabulary(objects, where)
+    return actions, objects

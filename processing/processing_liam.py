@@ -30,8 +30,7 @@ from .vocabulary_liam import (
     OBJECTS,
     PAD_ACTION,
     STOP_ACTION,
-    check_action_vocabulary,
-    check_object_vocabulary,
+    checked_vocabularies,
 )
 
 # --- Vocabularies (docs/design.md 6): ids of the default (ALFRED) lists ------------------
@@ -242,10 +241,8 @@ class LiamProcessor(ProcessorMixin):
         object_names: Sequence[str] | None = None,
         **kwargs: Any,
     ) -> None:
-        self.action_names = list(ACTIONS if action_names is None else action_names)
-        self.object_names = list(OBJECTS if object_names is None else object_names)
-        check_action_vocabulary(self.action_names, "LiamProcessor")
-        check_object_vocabulary(self.object_names, "LiamProcessor")
+        vocabularies = checked_vocabularies(action_names, object_names, "LiamProcessor")
+        self.action_names, self.object_names = vocabularies
         self._action_to_id = {name: i for i, name in enumerate(self.action_names)}
         self._object_to_id = {name: i for i, name in enumerate(self.object_names)}
         if tokenizer is None:
