@@ -12,7 +12,7 @@ import pytest
 
 from liam_hf.data.maps import (
     CENTRE,
-    GRID,
+    GRID_CELLS,
     cast_rays,
     dead_reckon,
     floor_range,
@@ -169,7 +169,7 @@ def test_object_channel_lights_only_after_in_view() -> None:
     nav = navigable_grid(row["reachable_positions"], row["start_pose"])
     _, _, visible = cast_rays(nav, r, c, (poses[:, 2] - 0) % 360, poses[:, 3])
     ar, ac = world_to_cells(np.array([0.0]), np.array([-1.5]), row["start_pose"])
-    in_view = [int(ar[0] * GRID + ac[0]) in set(v.tolist()) for v in visible]
+    in_view = [int(ar[0] * GRID_CELLS + ac[0]) in set(v.tolist()) for v in visible]
     assert in_view.index(True) == 3
 
 

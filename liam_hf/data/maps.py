@@ -35,9 +35,9 @@ from liam_hf.data.checks import (
 )
 from liam_hf.data.labels import action_names
 
-GRID = 240  #: cells per side
+GRID_CELLS = 240  #: cells per side
 CELL = 0.05  #: metres per cell
-CENTRE = GRID // 2  #: the start cell (row and column)
+CENTRE = GRID_CELLS // 2  #: the start cell (row and column)
 STEP_M = 0.25  #: MoveAhead_25 distance, the lattice of poses
 CAMERA_HEIGHT = 1.55  #: metres above the floor
 HFOV = 60.0  #: horizontal field of view, degrees
@@ -131,7 +131,7 @@ def floor_range(horizon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def navigable_grid(reachable: Mapping[str, Sequence[float]], start_pose: Mapping[str, float]) -> np.ndarray:
     """Boolean (240, 240): the 0.25 m squares (5 x 5 cells) around the layout's reachable positions."""
-    nav = np.zeros((GRID, GRID), dtype=bool)
+    nav = np.zeros((GRID_CELLS, GRID_CELLS), dtype=bool)
     rows, cols = world_to_cells(np.asarray(reachable["x"]), np.asarray(reachable["z"]), start_pose)
     _stamp_blobs(nav, rows, cols)
     return nav
@@ -146,7 +146,7 @@ def _stamp_blobs(grid: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> None:
     br, bc = _blob_offsets()
     rr = (np.asarray(rows)[:, None] + br[None]).ravel()
     cc = (np.asarray(cols)[:, None] + bc[None]).ravel()
-    ok = (rr >= 0) & (rr < GRID) & (cc >= 0) & (cc < GRID)
+    ok = (rr >= 0) & (rr < GRID_CELLS) & (cc >= 0) & (cc < GRID_CELLS)
     grid[rr[ok], cc[ok]] = True
 
 
@@ -168,8 +168,8 @@ def cast_rays(
         drow, dcol, d = _ray_template(round(float(heading[i])) % 360)
         rr = rows[i] + drow
         cc = cols[i] + dcol
-        inb = (rr >= 0) & (rr < GRID) & (cc >= 0) & (cc < GRID)
-        flat = np.where(inb, rr * GRID + cc, 0)
+        inb = (rr >= 0) & (rr < GRID_CELLS) & (cc >= 0) & (cc < GRID_CELLS)
+        flat = np.where(inb, rr * GRID_CELLS + cc, 0)
         # the agent's own 0.25 m square is floor even where the layout's reachable list leaves it out
         # (about 14 % of expert poses are not in FloorPlanN-layout.npy, which keeps a subset)
         own = (np.abs(drow) <= BLOB) & (np.abs(dcol) <= BLOB)
@@ -196,7 +196,7 @@ def cast_rays(
 
 def _first_seen(cells: list[np.ndarray], times: np.ndarray) -> np.ndarray:
     """(240*240,) first time each cell appears in cells[i] (seen at time times[i]); a large value if never."""
-    first = np.full(GRID * GRID, np.iinfo(np.int64).max, dtype=np.int64)
+    first = np.full(GRID_CELLS * GRID_CELLS, np.iinfo(np.int64).max, dtype=np.int64)
     for c, t in zip(cells, times, strict=True):
         # one time per assignment, so repeated cells are harmless
         first[c] = np.minimum(first[c], t)
@@ -205,8 +205,8 @@ def _first_seen(cells: list[np.ndarray], times: np.ndarray) -> np.ndarray:
 
 def _cumulative_pooled(first: np.ndarray, num_steps: int, pool: int) -> np.ndarray:
     """(T, R, R): share of each pooled block's cells whose first-seen time is <= t."""
-    res = GRID // pool
-    block = ((np.arange(GRID)[:, None] // pool) * res + np.arange(GRID)[None, :] // pool).ravel()
+    res = GRID_CELLS // pool
+    block = ((np.arange(GRID_CELLS)[:, None] // pool) * res + np.arange(GRID_CELLS)[None, :] // pool).ravel()
     seen = first < num_steps
     inc = np.zeros((num_steps + 1, res * res), dtype=np.float32)
     np.add.at(inc, (first[seen], block[seen]), 1.0 / (pool * pool))
@@ -228,12 +228,12 @@ def semantic_maps(
     map t only uses actions 0..t-1, T = len(actions)). A row with ``precomputed_maps`` (a folder or file of
     the authors' per-step 240 x 240 x C maps) is read from there instead (``load_precomputed_maps``).
     """
-    if GRID % resolution:
-        raise ValueError(f"resolution must divide {GRID}, got {resolution}")
+    if GRID_CELLS % resolution:
+        raise ValueError(f"resolution must divide {GRID_CELLS}, got {resolution}")
     if example.get("precomputed_maps"):
         return load_precomputed_maps(example["precomputed_maps"], resolution=resolution)
     check_geometry(example)
-    pool = GRID // resolution
+    pool = GRID_CELLS // resolution
     acts = action_names(example["actions"] if actions is None else actions)
     T = len(acts)
     C = NUM_BASE_CHANNELS + len(object_classes)
@@ -261,12 +261,12 @@ def semantic_maps(
     br, bc = _blob_offsets()
     blob_r = rows[:, None] + br[None]
     blob_c = cols[:, None] + bc[None]
-    ok = (blob_r >= 0) & (blob_r < GRID) & (blob_c >= 0) & (blob_c < GRID)
+    ok = (blob_r >= 0) & (blob_r < GRID_CELLS) & (blob_c >= 0) & (blob_c < GRID_CELLS)
     t_idx = np.broadcast_to(np.arange(T)[:, None], blob_r.shape)
     cur = np.zeros((T, resolution * resolution), dtype=np.float32)
     np.add.at(cur, (t_idx[ok], (blob_r[ok] // pool) * resolution + blob_c[ok] // pool), 1.0 / (pool * pool))
     out[:, 2] = cur.reshape(T, resolution, resolution)
-    past_cells = [np.where(ok[t], blob_r[t] * GRID + blob_c[t], -1) for t in range(T)]
+    past_cells = [np.where(ok[t], blob_r[t] * GRID_CELLS + blob_c[t], -1) for t in range(T)]
     past_cells = [c[c >= 0] for c in past_cells]
     out[:, 3] = _cumulative_pooled(_first_seen(past_cells, np.arange(T)), T, pool)
 
@@ -276,18 +276,18 @@ def semantic_maps(
         cls = np.asarray(objs["class"], dtype=object)
         if len(cls):
             orow, ocol = world_to_cells(np.asarray(objs["x"]), np.asarray(objs["z"]), start)
-            inb = (orow >= 0) & (orow < GRID) & (ocol >= 0) & (ocol < GRID)
+            inb = (orow >= 0) & (orow < GRID_CELLS) & (ocol >= 0) & (ocol < GRID_CELLS)
             for k, name in enumerate(object_classes):
                 sel = np.nonzero((cls == name) & inb)[0]
                 if not len(sel):
                     continue
-                seen_at = first_vis[orow[sel] * GRID + ocol[sel]]
-                first = np.full(GRID * GRID, np.iinfo(np.int64).max, dtype=np.int64)
+                seen_at = first_vis[orow[sel] * GRID_CELLS + ocol[sel]]
+                first = np.full(GRID_CELLS * GRID_CELLS, np.iinfo(np.int64).max, dtype=np.int64)
                 fr = (orow[sel][:, None] + br[None]).ravel()
                 fc = (ocol[sel][:, None] + bc[None]).ravel()
                 ft = np.repeat(seen_at, len(br))
-                okf = (fr >= 0) & (fr < GRID) & (fc >= 0) & (fc < GRID)
-                np.minimum.at(first, fr[okf] * GRID + fc[okf], ft[okf])
+                okf = (fr >= 0) & (fr < GRID_CELLS) & (fc >= 0) & (fc < GRID_CELLS)
+                np.minimum.at(first, fr[okf] * GRID_CELLS + fc[okf], ft[okf])
                 out[:, NUM_BASE_CHANNELS + k] = np.minimum(_cumulative_pooled(first, T, pool), 1.0)
     return out
 

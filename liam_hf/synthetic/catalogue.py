@@ -1,9 +1,10 @@
 """The synthetic world's catalogue.
 
-Grid and camera conventions, floor-plan numbering, task types, furniture, object pools and sizes, what can be
-heated / cooled / cleaned / sliced, and the class colours.
+The agent's height, camera horizons, floor-plan numbering, task types, furniture, object pools and sizes,
+what can be heated / cooled / cleaned / sliced, and the class colours.
 
-Every table here is used by both the dataset generator and the environment, so the two agree.
+Every table here is used by both the dataset generator and the environment, so the two agree. The grid
+step, camera height and field of view are ALFRED's, defined once in ``liam_hf.data.maps``.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import colorsys
 
 from liam_hf.processing.processing_liam import OBJECT_TO_ID, OBJECTS
 
-GRID = 0.25
 AGENT_Y = 0.900998
 HORIZONS = (-30, -15, 0, 15, 30, 45, 60)
 #: Synthetic floor plans are numbered from here (real ALFRED uses 1-430): kitchens 1001+, living

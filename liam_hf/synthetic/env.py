@@ -14,8 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from liam_hf.data.alfred import LayoutStore, default_layouts_dir, read_traj_json
-from liam_hf.data.maps import GRID as MAP_GRID
-from liam_hf.data.maps import NUM_BASE_CHANNELS
+from liam_hf.data.maps import GRID_CELLS, NUM_BASE_CHANNELS, STEP_M
 from liam_hf.processing.processing_liam import (
     ACTION_TO_ID,
     ACTIONS,
@@ -27,7 +26,7 @@ from liam_hf.processing.processing_liam import (
     OBJECTS,
     STOP_ACTION,
 )
-from liam_hf.synthetic.catalogue import GRID, TASK_TYPES
+from liam_hf.synthetic.catalogue import TASK_TYPES
 from liam_hf.synthetic.floorplan import SYNTHETIC_FILE, FloorPlan, floor_plan_from_json
 from liam_hf.synthetic.interact import interact, resolve
 from liam_hf.synthetic.mapping import EpisodeMap
@@ -103,8 +102,8 @@ class SyntheticAlfredEnv(gym.Env):
         unknown = [c for c in map_object_classes if c not in OBJECT_TO_ID]
         if unknown:
             raise ValueError(f"map_object_classes: {unknown} are not in the 82-class vocabulary")
-        if map_resolution < 1 or MAP_GRID % map_resolution:
-            raise ValueError(f"map_resolution must divide {MAP_GRID}, got {map_resolution}")
+        if map_resolution < 1 or GRID_CELLS % map_resolution:
+            raise ValueError(f"map_resolution must divide {GRID_CELLS}, got {map_resolution}")
         if max_steps < 1 or max_failures < 1:
             raise ValueError(f"max_steps and max_failures must be >= 1, got {max_steps}, {max_failures}")
         self.render_mode = render_mode
@@ -282,8 +281,8 @@ class _Episode:
         if self.task_type not in TASK_TYPES:
             raise ValueError(f"task_type {self.task_type!r} is not one of {list(TASK_TYPES)}")
         start = (
-            round((init["x"] - fp.ox) / GRID),
-            round((init["z"] - fp.oz) / GRID),
+            round((init["x"] - fp.ox) / STEP_M),
+            round((init["z"] - fp.oz) / STEP_M),
             round(init["rotation"] / 90) % 4,
         )
         if start[:2] not in fp.reachable:

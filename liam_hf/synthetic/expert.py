@@ -7,8 +7,8 @@ action (plus one after the last).
 
 from __future__ import annotations
 
+from liam_hf.data.maps import STEP_M
 from liam_hf.processing.processing_liam import API_TO_DISCRETE, INTERACTION_ACTIONS
-from liam_hf.synthetic.catalogue import GRID
 from liam_hf.synthetic.floorplan import Receptacle
 from liam_hf.synthetic.interact import resolve
 from liam_hf.synthetic.painter import Box, projected_bbox
@@ -109,7 +109,7 @@ class Episode:
         hz = best_horizon(self.fp, final, target.aim)
         if not actions and hz == self.world.horizon:
             raise Retry("already there: a GotoLocation subgoal without low actions")
-        loc = f"loc|{round(fx / GRID)}|{round(fz / GRID)}|{final[2]}|{hz}"
+        loc = f"loc|{round(fx / STEP_M)}|{round(fz / STEP_M)}|{final[2]}|{hz}"
         self.subgoal("GotoLocation", [pddl_name(dest_cls)], {"action": "GotoLocation", "location": loc})
         for a in actions:
             self.act(a)

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from liam_hf.synthetic.catalogue import FURNITURE, GRID, INSIDE_Y, OBJECT_POOLS, ROOMS, fmt_id, hsv
+from liam_hf.data.maps import STEP_M
+from liam_hf.synthetic.catalogue import FURNITURE, INSIDE_Y, OBJECT_POOLS, ROOMS, fmt_id, hsv
 
 #: The file of a floor plan in the dataset's ``layouts/`` folder, beside ALFRED's ``FloorPlanN-layout.npy``.
 SYNTHETIC_FILE = "FloorPlan{number}-synthetic.json"
@@ -68,12 +69,12 @@ class FloorPlan:
 
     def xz(self, i: int, j: int) -> tuple[float, float]:
         """World (x, z) of grid point (i, j), rounded to the centimetre as ALFRED's positions are."""
-        return (round(self.ox + GRID * i, 2), round(self.oz + GRID * j, 2))
+        return (round(self.ox + STEP_M * i, 2), round(self.oz + STEP_M * j, 2))
 
     @property
     def bounds(self) -> Rect:
         """The walls: x0, x1, z0, z1."""
-        return (self.ox - GRID, self.ox + GRID * self.nx, self.oz - GRID, self.oz + GRID * self.nz)
+        return (self.ox - STEP_M, self.ox + STEP_M * self.nx, self.oz - STEP_M, self.oz + STEP_M * self.nz)
 
     def recep(self, oid: str) -> Receptacle:
         """The receptacle with this object id (KeyError when there is none)."""
@@ -127,11 +128,11 @@ def _receptacle(cls: str, cells: Cells, wall: str, ox: float, oz: float, nx: int
     """The receptacle standing on ``cells`` (against ``wall``, or free-standing when it is "")."""
     _, _, height, kind, color = FURNITURE[cls]
     i0, i1, j0, j1 = cells
-    xmin, xmax, zmin, zmax = ox - GRID, ox + GRID * nx, oz - GRID, oz + GRID * nz
-    x0 = xmin if (wall == "-x") else ox + GRID * i0 - GRID / 2
-    x1 = xmax if (wall == "+x") else ox + GRID * i1 + GRID / 2
-    z0 = zmin if (wall == "-z") else oz + GRID * j0 - GRID / 2
-    z1 = zmax if (wall == "+z") else oz + GRID * j1 + GRID / 2
+    xmin, xmax, zmin, zmax = ox - STEP_M, ox + STEP_M * nx, oz - STEP_M, oz + STEP_M * nz
+    x0 = xmin if (wall == "-x") else ox + STEP_M * i0 - STEP_M / 2
+    x1 = xmax if (wall == "+x") else ox + STEP_M * i1 + STEP_M / 2
+    z0 = zmin if (wall == "-z") else oz + STEP_M * j0 - STEP_M / 2
+    z1 = zmax if (wall == "+z") else oz + STEP_M * j1 + STEP_M / 2
     # The face toward the room is the one opposite the wall.
     front = {"+x": "-x", "-x": "+x", "+z": "-z", "-z": "+z", "": ""}[wall]
     cx, cz = (x0 + x1) / 2, (z0 + z1) / 2
@@ -211,8 +212,8 @@ def _layout(rng: np.random.Generator, room: str, number: int) -> FloorPlan | Non
 
     required, optional, (lo, hi) = ROOMS[room]
     nx, nz = int(rng.integers(lo, hi + 1)), int(rng.integers(lo, hi + 1))
-    ox = GRID * int(rng.integers(-12, 2))
-    oz = GRID * int(rng.integers(-12, 2))
+    ox = STEP_M * int(rng.integers(-12, 2))
+    oz = STEP_M * int(rng.integers(-12, 2))
     n_opt = int(rng.integers(1, 3))
     names = list(required) + [optional[k] for k in rng.choice(len(optional), size=n_opt, replace=False)]
     blocked = np.zeros((nx, nz), dtype=bool)

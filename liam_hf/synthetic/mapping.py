@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from liam_hf.data.maps import GRID, NUM_BASE_CHANNELS, cast_rays, navigable_grid, world_to_cells
+from liam_hf.data.maps import GRID_CELLS, NUM_BASE_CHANNELS, cast_rays, navigable_grid, world_to_cells
 
 
 def _blobs(x: Sequence[float], z: Sequence[float], start_pose: Mapping[str, float]) -> np.ndarray:
@@ -34,30 +34,32 @@ class EpisodeMap:
     def __init__(
         self, geometry: Mapping[str, Any], object_classes: Sequence[str] = (), resolution: int = 60
     ) -> None:
-        if GRID % resolution:
-            raise ValueError(f"resolution must divide {GRID}, got {resolution}")
+        if GRID_CELLS % resolution:
+            raise ValueError(f"resolution must divide {GRID_CELLS}, got {resolution}")
         self.start = geometry["start_pose"]
         self.resolution = resolution
         self.nav = navigable_grid(geometry["reachable_positions"], self.start)
-        self.seen = np.zeros((3, GRID * GRID), dtype=bool)  # obstacles, explored floor, object-visible cells
-        self.past = np.zeros((GRID, GRID), dtype=bool)
+        # obstacles, explored floor, object-visible cells
+        self.seen = np.zeros((3, GRID_CELLS * GRID_CELLS), dtype=bool)
+        self.past = np.zeros((GRID_CELLS, GRID_CELLS), dtype=bool)
         self.poses: set[tuple[int, int, int, int]] = set()
         objs = geometry.get("object_positions") or {"class": [], "x": [], "z": []}
         cls = np.asarray(objs["class"], dtype=object)
         rows, cols = world_to_cells(np.asarray(objs["x"]), np.asarray(objs["z"]), self.start)
-        inb = (rows >= 0) & (rows < GRID) & (cols >= 0) & (cols < GRID)
+        inb = (rows >= 0) & (rows < GRID_CELLS) & (cols >= 0) & (cols < GRID_CELLS)
         # per class: (flat cells of its objects, their x, their z), and the blobs of those seen so far
         self.objects = []
         for name in object_classes:
             sel = np.nonzero((cls == name) & inb)[0] if len(cls) else np.zeros(0, dtype=np.int64)
             xs, zs = np.asarray(objs["x"])[sel], np.asarray(objs["z"])[sel]
-            self.objects.append((rows[sel] * GRID + cols[sel], xs, zs, np.zeros(len(sel), dtype=bool)))
-        self.object_grids = np.zeros((len(self.objects), GRID, GRID), dtype=bool)
+            self.objects.append((rows[sel] * GRID_CELLS + cols[sel], xs, zs, np.zeros(len(sel), dtype=bool)))
+        self.object_grids = np.zeros((len(self.objects), GRID_CELLS, GRID_CELLS), dtype=bool)
 
     def _pool(self, grid: np.ndarray) -> np.ndarray:
         """(240, 240) bool -> (R, R) float32 share of each block's cells that are set (exact: k / pool^2)."""
-        pool, r = GRID // self.resolution, self.resolution
-        counts = grid.reshape(r, pool, GRID).sum(1, dtype=np.int32).reshape(r, r, pool).sum(2, dtype=np.int32)
+        pool, r = GRID_CELLS // self.resolution, self.resolution
+        rows = grid.reshape(r, pool, GRID_CELLS).sum(1, dtype=np.int32)
+        counts = rows.reshape(r, r, pool).sum(2, dtype=np.int32)
         return (counts / np.float32(pool * pool)).astype(np.float32)
 
     def observe(self, x: float, z: float, rotation: float, horizon: float) -> np.ndarray:
@@ -75,8 +77,8 @@ class EpisodeMap:
         current = _blobs([x], [z], self.start)
         self.past |= current
         out = np.zeros((NUM_BASE_CHANNELS + len(self.objects), self.resolution, self.resolution), np.float32)
-        out[0] = self._pool(self.seen[0].reshape(GRID, GRID))
-        out[1] = self._pool(self.seen[1].reshape(GRID, GRID))
+        out[0] = self._pool(self.seen[0].reshape(GRID_CELLS, GRID_CELLS))
+        out[1] = self._pool(self.seen[1].reshape(GRID_CELLS, GRID_CELLS))
         out[2] = self._pool(current)
         out[3] = self._pool(self.past)
         for k in range(len(self.objects)):

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image, ImageDraw
 
-CAMERA_HEIGHT = 1.55
-FIELD_OF_VIEW = 60.0
+from liam_hf.data.maps import CAMERA_HEIGHT, HFOV
+
 NEAR = 0.05
 
 Color = tuple[int, int, int]
@@ -98,7 +98,7 @@ class Camera:
     @property
     def focal(self) -> float:
         """The focal length in pixels for the field of view."""
-        return (self.size / 2) / math.tan(math.radians(FIELD_OF_VIEW / 2))
+        return (self.size / 2) / math.tan(math.radians(HFOV / 2))  # square frames: HFOV = VFOV
 
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """World points (N, 3) -> camera coordinates (N, 3): right, up, forward."""

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from liam_hf.data.maps import GRID, dead_reckon, semantic_maps, world_to_cells
+from liam_hf.data.maps import GRID_CELLS, dead_reckon, semantic_maps, world_to_cells
 
 #: Names of the base map channels, FILM's order (docs/design.md 4.2); object channels follow, named by class.
 BASE_CHANNELS: tuple[str, ...] = ("obstacles", "explored", "current location", "past locations")
@@ -90,7 +90,7 @@ def map_poses(row: Mapping[str, Any], actions: Sequence[str], resolution: int = 
     start = row["start_pose"]
     world = dead_reckon(start, actions)
     rows, cols = world_to_cells(world[:, 0], world[:, 1], start)
-    scale = resolution / GRID
+    scale = resolution / GRID_CELLS
     heading = (world[:, 2] - float(start["rotation"])) % 360.0
     return np.stack([(rows + 0.5) * scale, (cols + 0.5) * scale, heading, world[:, 3]], axis=1)
 
