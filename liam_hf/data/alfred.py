@@ -22,7 +22,7 @@ import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import datasets
 import numpy as np
@@ -689,16 +689,18 @@ def _load_raw(
         raise
 
 
-def _load_parquet(
-    folder: Path,
-    split: str,
-    *,
-    streaming: bool,
-    skip_invalid: bool,
-    report_path: str | None,
-    cache_dir: str | None,
-) -> datasets.Dataset | datasets.IterableDataset:
+class _Reading(NamedTuple):
+    """How a split of shards is read: streamed or not, bad rows skipped or not, where skips are reported."""
+
+    streaming: bool
+    skip_invalid: bool
+    report_path: str | None
+    cache_dir: str | None
+
+
+def _load_parquet(folder: Path, split: str, reading: _Reading) -> datasets.Dataset | datasets.IterableDataset:
     """Rows of a split's Parquet shards, all checked first (shard set, files, every row's values)."""
+    streaming, skip_invalid, report_path, cache_dir = reading
     files = split_files(folder, split)
     if not files:
         raise FileNotFoundError(
@@ -732,15 +734,7 @@ def _load_parquet(
     return ds.filter(lambda t, a: (t, a) not in keys, input_columns=["trial", "annotation_index"])
 
 
-def _load_hub(
-    repo_id: str,
-    split: str,
-    *,
-    streaming: bool,
-    skip_invalid: bool,
-    report_path: str | None,
-    cache_dir: str | None,
-) -> datasets.Dataset | datasets.IterableDataset:
+def _load_hub(repo_id: str, split: str, reading: _Reading) -> datasets.Dataset | datasets.IterableDataset:
     """A Hub dataset repo written by build_alfred.py.
 
     Map-style: its shards are downloaded (or found in the local Hub cache, offline) and read as a folder, with
@@ -748,6 +742,7 @@ def _load_hub(
     """
     import huggingface_hub
 
+    streaming, cache_dir = reading.streaming, reading.cache_dir
     pattern = f"data/{split}-*.parquet"
     try:
         if streaming:
@@ -761,14 +756,7 @@ def _load_hub(
             f"{repo_id}: cannot get this Hub dataset ({type(exc).__name__}: {exc})"
         ) from exc
     if not streaming:
-        return _load_parquet(
-            Path(folder),
-            split,
-            streaming=False,
-            skip_invalid=skip_invalid,
-            report_path=report_path,
-            cache_dir=cache_dir,
-        )
+        return _load_parquet(Path(folder), split, reading._replace(streaming=False))
     check_shard_set(sorted(f"{repo_id}/{n}" for n in names if fnmatch.fnmatch(n, pattern)), split)
     return datasets.load_dataset(repo_id, split=split, streaming=True, cache_dir=cache_dir, features=FEATURES)
 
@@ -819,26 +807,13 @@ def load_alfred(
             **options,
         )
     path = Path(source)
+    reading = _Reading(streaming, skip_invalid, report, cache_dir)
     if path.is_dir():
-        ds = _load_parquet(
-            path,
-            split,
-            streaming=streaming,
-            skip_invalid=skip_invalid,
-            report_path=report,
-            cache_dir=cache_dir,
-        )
+        ds = _load_parquet(path, split, reading)
     elif not _looks_like_repo_id(str(source)):
         raise FileNotFoundError(f"{source}: no such folder (and not a Hub dataset repo id 'owner/name')")
     else:
-        ds = _load_hub(
-            str(source),
-            split,
-            streaming=streaming,
-            skip_invalid=skip_invalid,
-            report_path=report,
-            cache_dir=cache_dir,
-        )
+        ds = _load_hub(str(source), split, reading)
     if annotations == "first":
         ds = ds.filter(lambda row: row["annotation_index"] == 0)
     return ds
