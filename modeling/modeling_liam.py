@@ -1343,7 +1343,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         losses = {}  # progress has a target only over whole episodes (not on a cache)
         if labels is not None:
             full = progress if cache is None else None
-            losses = self._loss_output(action_logits, object_logits, full, labels, object_labels, valid)
+            terms = self.loss_terms(action_logits, object_logits, full, labels, object_labels, valid)
+            losses = self._loss_output(*terms)
         output = LiamActionOutput(
             action_logits=action_logits,
             object_logits=object_logits,
@@ -1631,17 +1632,8 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         progress = torch.sigmoid(self.progress_head(frame_hidden)).squeeze(-1)
         return action_logits, object_logits, progress
 
-    def _loss_output(
-        self,
-        action_logits: torch.Tensor,
-        object_logits: torch.Tensor,
-        progress: torch.Tensor | None,
-        labels: torch.Tensor,
-        object_labels: torch.Tensor | None,
-        valid: torch.Tensor,
-    ) -> dict[str, Any]:
+    def _loss_output(self, sums: dict[str, torch.Tensor], counts: dict[str, torch.Tensor]) -> dict[str, Any]:
         """The loss fields of the output: the weighted loss, each term's mean, and the sums and counts."""
-        sums, counts = self.loss_terms(action_logits, object_logits, progress, labels, object_labels, valid)
         means = {name: sums[name] / counts[name].clamp(min=1) for name in sums}
         return {
             "loss": weighted_loss(sums, counts, self.config),
