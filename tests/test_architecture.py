@@ -15,6 +15,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+#: The layers below training and evaluation: what both may import.
+_BELOW_TRAINING = {
+    "modeling", "processing", "precision", "data", "synthetic", "config_files", "loading", "agent",
+}  # fmt: skip
 #: layer -> the liam_hf layers it may import (itself always allowed). docs/architecture.md explains each.
 ALLOWED: dict[str, set[str]] = {
     "modeling": set(),
@@ -27,42 +31,10 @@ ALLOWED: dict[str, set[str]] = {
     "agent": {"modeling", "processing", "precision"},
     "hub": {"modeling", "processing"},
     "package": {"agent", "hub", "modeling", "processing"},
-    "training": {
-        "hub",
-        "modeling",
-        "processing",
-        "precision",
-        "data",
-        "synthetic",
-        "config_files",
-        "loading",
-        "agent",
-    },
-    "evaluation": {
-        "modeling",
-        "processing",
-        "precision",
-        "data",
-        "synthetic",
-        "config_files",
-        "loading",
-        "agent",
-    },
+    "training": _BELOW_TRAINING | {"hub"},
+    "evaluation": set(_BELOW_TRAINING),
     "viewer": {"modeling", "processing", "data", "synthetic", "config_files", "loading", "evaluation"},
-    "commands": {
-        "modeling",
-        "processing",
-        "precision",
-        "data",
-        "synthetic",
-        "config_files",
-        "loading",
-        "agent",
-        "hub",
-        "training",
-        "evaluation",
-        "viewer",
-    },
+    "commands": _BELOW_TRAINING | {"hub", "training", "evaluation", "viewer"},
 }
 
 #: Third-party top-level packages the remote-code files may import (what `trust_remote_code` users have).
