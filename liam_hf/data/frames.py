@@ -21,7 +21,8 @@ import torch
 from PIL import Image
 
 #: Upper bound of the cached pixel values of one process (bytes); frames beyond it are preprocessed anew.
-MAX_CACHE_BYTES = 2 << 30
+#: The demo's 400 trials at 64 px (about 15,000 frames) take about 0.7 GiB; at 224 px about 1,800 frames fit.
+MAX_CACHE_BYTES = 1 << 30
 
 
 def decode_frame(frame: Any) -> Image.Image:
