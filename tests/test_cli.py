@@ -121,7 +121,7 @@ def synth(tmp_path_factory):
 
 
 def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
-    """Liam train -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
+    """`liam train` -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
     cfg_file = tmp_path / "tiny.json"
     cfg_file.write_text(
         json.dumps(

@@ -41,7 +41,7 @@ COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
-    """Torchrun (and accelerate launch) with 2 processes (CPU, gloo) equal one process.
+    """`torchrun` (and accelerate launch) with 2 processes (CPU, gloo) equal one process.
 
     Micro-batch 2 on 2 processes == micro-batch 2 x 2 accumulation steps on one: same global batches, same
     dropout, same weights (within float tolerance).

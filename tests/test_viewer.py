@@ -192,7 +192,7 @@ def test_prediction_file_errors_name_the_field(synth, tmp_path):
 
 
 def test_evaluate_saves_predictions_and_the_pages_show_them(synth, tmp_path, capsys):
-    """Liam train -> evaluate --save_predictions -> view --predictions --gif -> push --dry-run --gifs."""
+    """`liam train` -> evaluate --save_predictions -> view --predictions --gif -> push --dry-run --gifs."""
     from liam_hf.commands.cli import main
     from liam_hf.training.trainer import train
 
