@@ -1,7 +1,6 @@
 """Real ALFRED without pixels: train each model row on the train split, evaluate on valid_seen / valid_unseen.
 
-    python scripts/alfred_no_pixels.py --data_source /path/to/alfred --recipe cpu [--rows NAME ...] [--seeds
-    0]
+    python scripts/alfred_no_pixels.py --data_source DIR [--recipe cpu] [--rows NAME ...] [--seeds K ...]
 
 Each row is a config under configs/ (the paper-size GPU recipe; `--recipe cpu` applies the smaller CPU recipe
 of CPU_RECIPE on top). Trains into `<out>/<row>-seed<k>` (git-ignored `runs/` by default; a finished model
