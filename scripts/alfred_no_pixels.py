@@ -37,7 +37,8 @@ ROWS = {
 SPLITS = ("valid_seen", "valid_unseen")
 BASELINE_ORDERS = (1, 3, 5, 9)
 #: The CPU recipe (one core per run): width 128, no dropout, a high learning rate, fp32, and 1,500 steps of 16
-#: annotations (24,000 annotations drawn by the seeded data order from all 21,025: about 1.14 epochs).
+#: annotations (24,000 annotations drawn by the seeded data order from all 21,025: about 1.14 epochs). The map
+#: rows take MAP_ROW_STEPS steps instead, so that they too finish in 45 minutes.
 CPU_RECIPE: dict[str, Any] = {
     "annotations": "all",
     "max_steps": 1500,
@@ -61,6 +62,10 @@ CPU_RECIPE: dict[str, Any] = {
         "adapter_dropout": 0.0,
     },
 }
+#: Steps of the CPU recipe for the rows with a map: the map encoder's convolutions over every step's map and
+#: rasterising those maps make a step about 8x dearer than without (5.3 s vs 0.67 s here, one thread).
+MAP_ROW_STEPS = 360
+MAP_ROWS = ("lang_actions_map", "lang_actions_map_objects", "lang_actions_map_objects_k0")
 
 logger = logging.getLogger("alfred_no_pixels")
 
@@ -70,12 +75,17 @@ def row_name(row: str, tag: str | None) -> str:
     return row if tag is None else f"{row}@{tag}"
 
 
+def cpu_recipe(row: str) -> dict[str, Any]:
+    """The CPU recipe's overrides for one row (the map rows take fewer steps)."""
+    return {**CPU_RECIPE, "max_steps": MAP_ROW_STEPS} if row in MAP_ROWS else dict(CPU_RECIPE)
+
+
 def train_config(row: str, args: argparse.Namespace, seed: int) -> Any:
     """The TrainConfig of one row: its config file, the recipe, and this run's data / output / seed."""
     from liam_hf.config_files import load_config
     from liam_hf.training.config import TrainConfig
 
-    overrides: dict[str, Any] = dict(CPU_RECIPE) if args.recipe == "cpu" else {}
+    overrides: dict[str, Any] = cpu_recipe(row) if args.recipe == "cpu" else {}
     overrides.update(
         {
             "data_source": args.data_source,
@@ -238,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                     "config": f"configs/{ROWS[row]}",
                     "recipe": args.recipe,
                     "seed": seed,
-                    "overrides": CPU_RECIPE if args.recipe == "cpu" else {},
+                    "overrides": cpu_recipe(row) if args.recipe == "cpu" else {},
                     "num_epochs": cfg.num_epochs,
                     "max_steps": cfg.max_steps,
                     "annotations": cfg.annotations,
