@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from alfred_no_pixels import CPU_RECIPE, REPO, ROWS, SPLITS
+from alfred_no_pixels import CPU_RECIPE, MAP_ROW_STEPS, MAP_ROWS, REPO, ROWS, SPLITS
 
 #: The paper's Table 2 (end-to-end, ViT-B-32 with frames, %, accuracy / F1; its F1 averaging is not stated).
 PAPER_TABLE_2 = [
@@ -75,7 +75,7 @@ def ordered(names: Any) -> list[str]:
     return sorted(names, key=lambda n: (tag_of(n) or "", list(ROWS).index(row_of(n)), n))
 
 
-def model_table(results: dict[str, Any]) -> list[str]:
+def model_table(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
     """Accuracy and macro-F1 of every model and baseline on both splits, then the paper's Table 2 rows."""
     models = ordered(results[SPLITS[0]]["models"])
     lines = [
@@ -90,8 +90,8 @@ def model_table(results: dict[str, Any]) -> list[str]:
             f"{pct(results[s]['models'][name]['accuracy'])} | {pct(results[s]['models'][name]['macro_f1'])}"
             for s in SPLITS
         ]
-        variant = f" ({tag_of(name)})" if tag_of(name) else ""
-        lines.append(f"| `{name}`: {DESCRIPTIONS[row_of(name)]}{variant} | {' | '.join(cells)} |")
+        steps = f", {notes[name]['max_steps']} steps" if name in notes else ""
+        lines.append(f"| `{name}`: {DESCRIPTIONS[row_of(name)]}{steps} | {' | '.join(cells)} |")
     for name in sorted(results[SPLITS[0]]["baselines"]):
         cells = [
             f"{pct(results[s]['baselines'][name]['accuracy'])} | "
@@ -120,28 +120,37 @@ def rare_table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
-def modality_lines(results: dict[str, Any]) -> list[str]:
-    """What each input adds: the accuracy and macro-F1 differences of the rows that differ by it."""
+def comparable_pairs(before: str, after: str, notes: dict[str, Any]) -> list[tuple[str, str]]:
+    """(before, after) model names of seed 0 of the two rows trained for the same number of steps."""
+    def by_steps(row: str) -> dict[int, str]:
+        names = [n for n in ordered(notes) if row_of(n) == row and "-seed" not in n]
+        return {notes[n]["max_steps"]: n for n in names}
+
+    earlier, later = by_steps(before), by_steps(after)
+    return [(earlier[steps], later[steps]) for steps in sorted(later, reverse=True) if steps in earlier]
+
+
+def modality_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
+    """What each input adds: the accuracy and macro-F1 differences of the rows that differ by it.
+
+    Only rows trained for the same number of steps are compared (the map rows' CPU recipe is shorter).
+    """
     models = results[SPLITS[0]]["models"]
     lines = []
-    tags = sorted({t for t in map(tag_of, models) if t})
-    steps = list(MODALITY_STEPS)
-    steps += [
-        (f"{what}, recipe variant {t}", f"{b}@{t}", f"{a}@{t}") for t in tags for what, b, a in MODALITY_STEPS
-    ]
-    for what, before, after in steps:
-        if before not in models or after not in models:
-            if "@" not in before:
-                lines.append(f"- {what}: not measured (`{before}` or `{after}` was not run).")
-            continue
-        deltas = []
-        for s in SPLITS:
-            a, b = results[s]["models"][after], results[s]["models"][before]
-            deltas.append(
-                f"{s} {100 * (a['accuracy'] - b['accuracy']):+.2f} accuracy, "
-                f"{100 * (a['macro_f1'] - b['macro_f1']):+.2f} macro-F1"
-            )
-        lines.append(f"- {what} (`{after}` minus `{before}`): " + "; ".join(deltas) + ".")
+    for what, before, after in MODALITY_STEPS:
+        pairs = [(b, a) for b, a in comparable_pairs(before, after, notes) if b in models and a in models]
+        if not pairs:
+            lines.append(f"- {what}: not measured (no `{before}` and `{after}` trained for the same steps).")
+        for b_name, a_name in pairs:
+            deltas = []
+            for s in SPLITS:
+                a, b = results[s]["models"][a_name], results[s]["models"][b_name]
+                deltas.append(
+                    f"{s} {100 * (a['accuracy'] - b['accuracy']):+.2f} accuracy, "
+                    f"{100 * (a['macro_f1'] - b['macro_f1']):+.2f} macro-F1"
+                )
+            steps = notes[a_name]["max_steps"]
+            lines.append(f"- {what}, {steps} steps (`{a_name}` minus `{b_name}`): " + "; ".join(deltas) + ".")
     return lines
 
 
@@ -243,12 +252,12 @@ def intro_lines(notes: dict[str, Any]) -> list[str]:
     ]
 
 
-def results_lines(results: dict[str, Any]) -> list[str]:
+def results_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
     """The results table, the best model, what each modality adds, rare classes and the spread over seeds."""
     return [
         "## Results",
         "",
-        *model_table(results),
+        *model_table(results, notes),
         "",
         *best_line(results),
         "",
@@ -260,7 +269,7 @@ def results_lines(results: dict[str, Any]) -> list[str]:
         "",
         "## What each modality adds",
         "",
-        *modality_lines(results),
+        *modality_lines(results, notes),
         "",
         "Per-class F1 of the rare interaction actions (%, `-`: class absent from truth and predictions):",
         "",
@@ -295,14 +304,19 @@ def clip_lines() -> list[str]:
 def recipe_lines(notes: dict[str, Any]) -> list[str]:
     """The CPU and GPU recipes, the command of every run, and how this file is regenerated."""
     recipe = json.dumps(CPU_RECIPE, sort_keys=True)
+    map_rows = ", ".join(f"`{r}`" for r in MAP_ROWS)
     return [
         "## Recipes and commands",
         "",
         (
             "CPU recipe (what produced every number above): the row's config under `configs/` with these "
-            f"overrides (`scripts/alfred_no_pixels.py --recipe cpu`): `{recipe}`. `max_steps` optimisation "
-            "steps of 16 annotations drawn by the seeded data order from all train annotations (a random "
-            "subset, without repeats within an epoch); `--max_steps N` changes it."
+            f"overrides (`scripts/alfred_no_pixels.py --recipe cpu`): `{recipe}`, except that the rows "
+            f"with a map ({map_rows}) take {MAP_ROW_STEPS} steps, so that they too "
+            "finish within 45 minutes on one core: their map encoder and the rasterising of every step's map "
+            "make a step about 8x dearer. `max_steps` optimisation steps of 16 annotations drawn by the "
+            "seeded data order from all train annotations (a random subset, without repeats within an "
+            "epoch); `--max_steps N --tag NAME` trains a variant `row@NAME`, which is how the rows without a "
+            f"map were also trained for {MAP_ROW_STEPS} steps to compare with the map rows."
         ),
         "",
         (
@@ -346,7 +360,7 @@ def render(results: dict[str, Any], notes: dict[str, Any], build: dict[str, Any]
     """RESULTS.md: its sections in order."""
     parts = [
         *intro_lines(notes),
-        *results_lines(results),
+        *results_lines(results, notes),
         *clip_lines(),
         *recipe_lines(notes),
         *build_lines(build),

@@ -1,0 +1,69 @@
+"""The real-ALFRED scripts: every row's CPU recipe, and RESULTS.md as the committed results render it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import alfred_no_pixels  # noqa: E402
+import alfred_results_md  # noqa: E402
+
+
+def _uses_map(config_file: str) -> bool:
+    return bool(yaml.safe_load((ROOT / "configs" / config_file).read_text())["model"].get("use_map"))
+
+
+def test_exactly_the_rows_with_a_map_take_the_shorter_cpu_recipe() -> None:
+    for row, config_file in alfred_no_pixels.ROWS.items():
+        steps = alfred_no_pixels.cpu_recipe(row)["max_steps"]
+        expected = alfred_no_pixels.MAP_ROW_STEPS if _uses_map(config_file) else 1500
+        assert steps == expected, row
+
+
+def test_train_config_applies_the_rows_recipe_and_the_step_override() -> None:
+    def args(**kw: object) -> argparse.Namespace:
+        base = dict(
+            recipe="cpu", data_source="/data", out="/runs", tag=None, num_epochs=None, max_steps=None,
+            pretrained=None, max_episodes=None,
+        )
+        return argparse.Namespace(**{**base, **kw})
+
+    cfg = alfred_no_pixels.train_config("lang_actions_map", args(), seed=0)
+    assert (cfg.max_steps, cfg.model["hidden_size"]) == (alfred_no_pixels.MAP_ROW_STEPS, 128)
+    assert alfred_no_pixels.train_config("lang_actions", args(), seed=0).max_steps == 1500
+    variant = alfred_no_pixels.train_config("lang_actions", args(max_steps=360, tag="360steps"), seed=1)
+    assert variant.max_steps == 360 and variant.output_dir == "/runs/lang_actions@360steps-seed1"
+
+
+def test_modalities_are_compared_only_between_rows_trained_for_the_same_steps() -> None:
+    notes = {
+        "lang_actions": {"max_steps": 1500},
+        "lang_actions@360steps": {"max_steps": 360},
+        "lang_actions@360steps-seed1": {"max_steps": 360},
+        "lang_actions_map": {"max_steps": 360},
+        "actions_only": {"max_steps": 1500},
+    }
+    pairs = alfred_results_md.comparable_pairs("lang_actions", "lang_actions_map", notes)
+    assert pairs == [("lang_actions@360steps", "lang_actions_map")]
+    assert alfred_results_md.comparable_pairs("actions_only", "lang_actions", notes) == [
+        ("actions_only", "lang_actions")
+    ]
+    assert alfred_results_md.comparable_pairs("lang_actions_map", "lang_actions_map_objects", notes) == []
+
+
+def test_results_md_is_what_the_committed_results_render() -> None:
+    results_path = ROOT / "results" / "alfred_no_pixels.json"
+    results = json.loads(results_path.read_text())
+    notes = json.loads(results_path.with_name(results_path.stem + "_runs.json").read_text())
+    build = json.loads(results_path.with_name("text_cache_build.json").read_text())
+    rendered = alfred_results_md.render(results, notes, build)
+    assert rendered == (ROOT / "RESULTS.md").read_text(), (
+        "RESULTS.md differs from `python scripts/alfred_results_md.py`: regenerate it, never edit it by hand"
+    )
