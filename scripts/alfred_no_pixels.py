@@ -70,9 +70,18 @@ MAP_ROWS = ("lang_actions_map", "lang_actions_map_objects", "lang_actions_map_ob
 logger = logging.getLogger("alfred_no_pixels")
 
 
+#: How a model's name in the results adds a recipe variant and a seed to its row: `row@tag-seedK`.
+TAG_SEPARATOR, SEED_SEPARATOR = "@", "-seed"
+
+
 def row_name(row: str, tag: str | None) -> str:
     """A row's name in the results: the row, or `row@tag` for a variant of the recipe (e.g. fewer steps)."""
-    return row if tag is None else f"{row}@{tag}"
+    return row if tag is None else f"{row}{TAG_SEPARATOR}{tag}"
+
+
+def model_name(row: str, tag: str | None, seed: int) -> str:
+    """A run's name in the results: `row_name`, then `-seedK` for every seed but 0."""
+    return row_name(row, tag) + ("" if seed == 0 else f"{SEED_SEPARATOR}{seed}")
 
 
 def cpu_recipe(row: str) -> dict[str, Any]:
@@ -89,7 +98,7 @@ def train_config(row: str, args: argparse.Namespace, seed: int) -> Any:
     overrides.update(
         {
             "data_source": args.data_source,
-            "output_dir": str(Path(args.out) / f"{row_name(row, args.tag)}-seed{seed}"),
+            "output_dir": str(Path(args.out) / f"{row_name(row, args.tag)}{SEED_SEPARATOR}{seed}"),
             "seed": seed,
         }
     )
@@ -237,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for row in args.rows:
         for seed in args.seeds:
-            name = row_name(row, args.tag) + ("" if seed == 0 else f"-seed{seed}")
+            name = model_name(row, args.tag, seed)
             cfg = train_config(row, args, seed)
             model_dir = train_row(cfg)
             start = time.perf_counter()

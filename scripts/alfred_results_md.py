@@ -16,7 +16,16 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from alfred_no_pixels import CPU_RECIPE, MAP_ROW_STEPS, MAP_ROWS, REPO, ROWS, SPLITS
+from alfred_no_pixels import (
+    CPU_RECIPE,
+    MAP_ROW_STEPS,
+    MAP_ROWS,
+    REPO,
+    ROWS,
+    SEED_SEPARATOR,
+    SPLITS,
+    TAG_SEPARATOR,
+)
 
 #: The paper's Table 2 (end-to-end, ViT-B-32 with frames, %, accuracy / F1; its F1 averaging is not stated).
 PAPER_TABLE_2 = [
@@ -56,17 +65,17 @@ def pct(x: float) -> str:
 
 def base_name(name: str) -> str:
     """A model name without its seed (`row`, `row@tag`; the seeds of one recipe share it)."""
-    return name.split("-seed")[0]
+    return name.split(SEED_SEPARATOR)[0]
 
 
 def row_of(name: str) -> str:
     """The configured row of a model name (`row`, `row-seedK`, `row@tag`, `row@tag-seedK`)."""
-    return base_name(name).split("@")[0]
+    return base_name(name).split(TAG_SEPARATOR)[0]
 
 
 def tag_of(name: str) -> str | None:
     """The recipe variant of a model name (`row@tag`), None for the CPU recipe itself."""
-    _, at, tag = base_name(name).partition("@")
+    _, at, tag = base_name(name).partition(TAG_SEPARATOR)
     return tag if at else None
 
 
@@ -111,7 +120,7 @@ def rare_table(results: dict[str, Any]) -> list[str]:
     """Per-class F1 of the rare interaction actions for every model of seed 0, per split."""
     lines = ["| model | split | " + " | ".join(RARE) + " |", "|---|---|" + "---|" * len(RARE)]
     for name in ordered(results[SPLITS[0]]["models"]):
-        if "-seed" in name:
+        if SEED_SEPARATOR in name:
             continue
         for s in SPLITS:
             f1 = results[s]["models"][name]["per_class_f1"]
@@ -123,7 +132,7 @@ def rare_table(results: dict[str, Any]) -> list[str]:
 def comparable_pairs(before: str, after: str, notes: dict[str, Any]) -> list[tuple[str, str]]:
     """(before, after) model names of seed 0 of the two rows trained for the same number of steps."""
     def by_steps(row: str) -> dict[int, str]:
-        names = [n for n in ordered(notes) if row_of(n) == row and "-seed" not in n]
+        names = [n for n in ordered(notes) if row_of(n) == row and SEED_SEPARATOR not in n]
         return {notes[n]["max_steps"]: n for n in names}
 
     earlier, later = by_steps(before), by_steps(after)
