@@ -1,9 +1,12 @@
 """The CLIP feature cache's pipeline against bare `encode_image` on ready tensors, in one run.
 
-The pipeline is `build_feature_cache` as training runs it: read rows, decode the 300 x 300 PNG frames,
-preprocess, the CLIP image and text towers (ViT-B-32 config, random weights, fp32), write the Arrow cache.
-The reference encodes the same number of already-preprocessed frames with `get_image_features` at the same
-batch size. `efficiency` is the pipeline's frames per second over the reference's.
+The pipeline is `build_feature_cache` as training runs it: read rows, decode the 300 x 300 PNG frames and
+preprocess them (in a background thread, one trial ahead of the image tower), the CLIP image tower
+(ViT-B-32 config, random weights, fp32), the instruction's word features from the text cache (built once
+before, as `liam train` builds it before the feature cache), write the Arrow cache. Every run starts with an
+empty in-memory frame cache, as a fresh process does. The reference encodes the same number of
+already-preprocessed frames with `get_image_features` at the same batch size. `efficiency` is the
+pipeline's frames per second over the reference's.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ def measure(trials: int, repeats: int) -> dict[str, Any]:
 
     from benchmarks.train_step import full_size_model
     from liam_hf.data.feature_cache import build_feature_cache
+    from liam_hf.data.frames import PIXELS
+    from liam_hf.data.text_cache import text_lookup_for
 
     model = full_size_model().eval()
     processor = LiamProcessor.from_config(model.config)
@@ -46,9 +51,13 @@ def measure(trials: int, repeats: int) -> dict[str, Any]:
         frames = sum(len(r["frames"]) for r in rows)
         size = model.config.image_size
         pixels = torch.randn(frames, 3, size, size)
+        text = text_lookup_for(rows, model, processor, model.config.language_granularity, root=work / "text")
 
         def pipeline() -> None:
-            build_feature_cache(rows, model, processor, work / "cache", batch_size=BATCH, overwrite=True)
+            PIXELS.clear()
+            build_feature_cache(
+                rows, model, processor, work / "cache", batch_size=BATCH, overwrite=True, text_lookup=text
+            )
 
         @torch.no_grad()
         def bare() -> None:

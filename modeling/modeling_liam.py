@@ -875,7 +875,7 @@ class LiamPreTrainedModel(PreTrainedModel):
         for key, tensor in sorted(self.clip.state_dict().items()):
             tensor = tensor.detach().to("cpu").contiguous()
             digest.update(f"{key}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
-            digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+            digest.update(tensor.reshape(-1).view(torch.uint8).numpy())  # the buffer itself, no copy
         return digest.hexdigest()
 
 

@@ -265,3 +265,45 @@ def test_retrain_after_editing_instructions_and_frames_never_reuses_old_features
     fresh = run(tmp_path / "fresh", "never")
     assert not np.allclose(again, old, rtol=1e-4)
     np.testing.assert_allclose(again, fresh, rtol=1e-4)
+
+
+def test_frames_are_prepared_in_a_background_thread_with_equal_features(
+    rows, processor, tmp_path: Path, monkeypatch
+) -> None:
+    import threading
+
+    from liam_hf.data import feature_cache
+
+    threads = []
+    prepare = feature_cache._prepare_frames
+
+    def recording(processor, frames):
+        threads.append(threading.current_thread().name)
+        return prepare(processor, frames)
+
+    monkeypatch.setattr(feature_cache, "_prepare_frames", recording)
+    enc = FakeEncoder()
+    lookup = FeatureLookup(
+        load_feature_cache(build_feature_cache(rows, enc, processor, tmp_path / "c"), enc.clip_fingerprint())
+    )
+    assert len(threads) == 2 and all(name.startswith("liam-feature-frames") for name in threads)
+    row = next(r for r in rows if r["frames"])
+    want = enc.get_image_features(processor.preprocess_images(row["frames"])).numpy()
+    np.testing.assert_allclose(lookup(row)["image_embeds"], want, rtol=1e-5, atol=1e-6)
+
+
+def test_an_undecodable_frame_fails_the_build_with_its_own_error(rows, processor, tmp_path: Path) -> None:
+    import datasets
+    from PIL import UnidentifiedImageError
+
+    undecoded = rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
+
+    def corrupt_frames(row: dict) -> dict:
+        if row["frames"]:
+            row["frames"] = [{"bytes": b"not a png", "path": None}] * len(row["frames"])
+        return row
+
+    bad = undecoded.map(corrupt_frames, cache_file_name=str(tmp_path.parent / "bad.arrow"))
+    with pytest.raises(UnidentifiedImageError):
+        build_feature_cache(bad, FakeEncoder(), processor, tmp_path / "cache")
+    assert list(tmp_path.iterdir()) == []

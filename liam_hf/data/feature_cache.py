@@ -26,7 +26,10 @@ import os
 import shutil
 import time
 import uuid
+from collections import deque
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -150,32 +153,81 @@ class _Encoder:
                 outs.append(_to_numpy(self._run(self.encoder.get_text_features, chunk)))
         return np.concatenate(outs, 0)
 
-    def images(self, frames: list[Any]) -> np.ndarray | None:
-        if not frames:
+    def images(self, pixels: Any) -> np.ndarray | None:
+        """(T, D) features of a trial's preprocessed frames (T, 3, S, S), in batches; None without frames."""
+        if pixels is None or len(pixels) == 0:
             return None
-        from liam_hf.data.frames import pixel_values
-
-        outs = []
-        for i in range(0, len(frames), self.batch_size):
-            pixels = pixel_values(self.processor, frames[i : i + self.batch_size])
-            outs.append(_to_numpy(self._run(self.encoder.get_image_features, pixels)))
+        outs = [
+            _to_numpy(self._run(self.encoder.get_image_features, pixels[i : i + self.batch_size]))
+            for i in range(0, len(pixels), self.batch_size)
+        ]
         return np.concatenate(outs, 0)
+
+
+@dataclass
+class _TrialFrames:
+    """A trial's frames made ready for the image tower: pixel values and the sha256 of each frame's bytes."""
+
+    pixels: Any
+    hashes: list[bytes]
+
+
+def _prepare_frames(processor: Any, frames: list[Any]) -> _TrialFrames:
+    """Decode and preprocess a trial's frames and hash their bytes (runs in the prefetch thread)."""
+    from liam_hf.data.frames import pixel_values
+
+    pixels = pixel_values(processor, frames) if frames else None
+    return _TrialFrames(pixels, [hashlib.sha256(_frame_bytes(f)).digest() for f in frames])
+
+
+def _trial_key(row: Mapping[str, Any]) -> tuple[Any, Any]:
+    return (row.get("split"), row.get("trial") or row["task_id"])
+
+
+def _with_frames(
+    rows: Iterable[Mapping[str, Any]], processor: Any
+) -> Iterator[tuple[Mapping[str, Any], _TrialFrames | None]]:
+    """(row, frames) in order; frames for the first row of each trial (its annotations share them), else None.
+
+    The frames of the next row are decoded and preprocessed in a background thread while the caller encodes
+    the current one (PNG decoding and resizing release the GIL), so the image tower does not wait for them.
+    Errors of the background work are raised here, unchanged, at the row they belong to.
+    """
+    pending: deque[tuple[Mapping[str, Any], Future | None]] = deque()
+    last_key: Any = None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="liam-feature-frames") as pool:
+        try:
+            for row in rows:
+                key = _trial_key(row)
+                job = None
+                if key != last_key:
+                    last_key = key
+                    job = pool.submit(_prepare_frames, processor, list(row.get("frames") or []))
+                pending.append((row, job))
+                if len(pending) > 1:
+                    earlier, earlier_job = pending.popleft()
+                    yield earlier, None if earlier_job is None else earlier_job.result()
+            while pending:
+                earlier, earlier_job = pending.popleft()
+                yield earlier, None if earlier_job is None else earlier_job.result()
+        finally:
+            for _, job in pending:  # stopped early (an error): no work left behind
+                if job is not None:
+                    job.cancel()
 
 
 def _cache_rows(
     rows: Iterable[Mapping[str, Any]], enc: _Encoder, dim_box: list[int], counts: dict[str, int]
 ) -> Iterator[dict[str, Any]]:
-    last_key, last_images, last_frames = None, None, None
+    last_images, last_hashes = None, None
     total = len(rows) if hasattr(rows, "__len__") else None
-    for row in tqdm(
-        rows, total=total, desc="feature cache", unit="row", disable=None
+    for row, frames in tqdm(
+        _with_frames(rows, enc.processor), total=total, desc="feature cache", unit="row", disable=None
     ):  # None: off without a tty
         text = enc.text(row)
         dim_box[0] = text.shape[1]
-        key = (row.get("split"), row.get("trial") or row["task_id"])
-        if key != last_key:  # the annotations of a trial share its frames: encode them once
-            last_key, last_images = key, enc.images(list(row.get("frames") or []))
-            last_frames = [hashlib.sha256(_frame_bytes(f)).digest() for f in row.get("frames") or []]
+        if frames is not None:  # the first row of a trial: encode its frames once
+            last_images, last_hashes = enc.images(frames.pixels), frames.hashes
         images = last_images if last_images is not None else np.zeros((0, text.shape[1]), np.float32)
         counts["rows"] += 1
         counts["frames"] += len(images)
@@ -184,7 +236,7 @@ def _cache_rows(
             "trial": row.get("trial") or row["task_id"],
             "split": row.get("split") or "",
             "annotation_index": int(row["annotation_index"]),
-            "content": _digest_with(row, last_frames),
+            "content": _digest_with(row, last_hashes),
             "text_embeds": text,
             "image_embeds": images,
         }
@@ -229,11 +281,21 @@ def build_feature_cache(
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
-    fingerprint = str(encoder.clip_fingerprint(processor))
-    dim = _probe_dim(encoder, processor, granularity)
-    enc = _Encoder(encoder, processor, granularity, batch_size, device, autocast_dtype, text_lookup)
-    counts = {"rows": 0, "frames": 0}
+    if not callable(getattr(encoder, "clip_fingerprint", None)):
+        raise TypeError(f"the encoder ({type(encoder).__name__}) needs clip_fingerprint(processor) -> str")
     start = time.time()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="liam-fingerprint") as pool:
+        # hashing the weights (seconds for a ViT-B) runs beside the encoding; nothing changes them meanwhile
+        fingerprint = pool.submit(encoder.clip_fingerprint, processor)
+        dim = _probe_dim(encoder, processor, granularity)
+        enc = _Encoder(encoder, processor, granularity, batch_size, device, autocast_dtype, text_lookup)
+        return _build(dataset, enc, dim, out, fingerprint, start)
+
+
+def _build(dataset: Any, enc: _Encoder, dim: int, out: Path, fingerprint: Future, start: float) -> Path:
+    """Encode every row into a temporary folder, write its info, and move it into place."""
+    processor, granularity = enc.processor, enc.granularity
+    counts = {"rows": 0, "frames": 0}
     with atomic_directory(out) as tmp:
         dim_box = [dim]
         try:
@@ -253,7 +315,7 @@ def build_feature_cache(
         shutil.rmtree(tmp / "_build", ignore_errors=True)
         info = {
             "format_version": FORMAT_VERSION,
-            "fingerprint": fingerprint,
+            "fingerprint": str(fingerprint.result()),
             "granularity": granularity,
             "dim": dim,
             "processor": processor_settings(processor),
