@@ -74,7 +74,7 @@ def load_model(
     except (ValueError, OSError) as exc:  # LiamConfig's range checks, strict weights, unreadable files
         raise CheckpointError(f"cannot load the model in {path}: {exc}") from exc
     try:  # this package's own classes, never code from the folder (and never a "run the custom code?" prompt)
-        processor = LiamProcessor.from_pretrained(path, trust_remote_code=False)
+        processor = LiamProcessor.from_pretrained(path, trust_remote_code=False, config=model.config)
     except (OSError, ValueError):
         processor = LiamProcessor.from_config(model.config)
     processor.check_config(model.config)  # fail fast: vocabularies, granularity, sizes agree

@@ -335,7 +335,9 @@ def test_loading_a_model_folder_runs_none_of_its_code_and_never_prompts(tmp_path
     """`load_model` uses this package's classes, never the remote code a model folder carries.
 
     Before the fix, loading the processor in a fresh interpreter asked "Do you wish to run the custom code?
-    [y/N]" on the terminal (a "y" would have run the folder's Python).
+    [y/N]" on the terminal (a "y" would have run the folder's Python). Loading also printed transformers'
+    warning about instantiating "a model of type ``" (its tokenizer loader read config.json without LIAM
+    registered); the processor now passes the model's config.
     """
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction
     from liam_hf.processing.processing_liam import LiamProcessor
@@ -356,4 +358,5 @@ def test_loading_a_model_folder_runs_none_of_its_code_and_never_prompts(tmp_path
     assert run.returncode == 0, run.stderr
     assert "loaded" in run.stdout
     assert "custom code" not in run.stdout + run.stderr
+    assert "instantiate a model of type" not in run.stderr  # the tokenizer is given the model's config
     assert not marker.exists()
