@@ -94,6 +94,7 @@ def demo_section() -> dict[str, Any]:
     summary = json.loads((out / "results" / "demo_summary.json").read_text())
     return {
         "seconds": seconds,
+        "output_dir": str(out),  # kept: the run's tables feed README's demo section (scripts/demo_readme.py)
         "stages_s": summary["timings_s"],
         "margin_over_best_baseline_points": summary["margin_over_best_baseline_points"],
         "goal_s": 300,
