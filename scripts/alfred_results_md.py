@@ -209,16 +209,43 @@ def best_line(results: dict[str, Any]) -> list[str]:
     ]
 
 
-def not_run_lines(results: dict[str, Any]) -> list[str]:
-    """The configured rows without a number (named, so a missing row is never silent)."""
+#: The k=0 variant of a row, trained when that row is the best of its recipe (the issue's "best of these").
+K0_OF = {"lang_actions": "lang_actions_k0", "lang_actions_map_objects": "lang_actions_map_objects_k0"}
+
+
+def _outscored_by(row: str, results: dict[str, Any], notes: dict[str, Any]) -> str | None:
+    """Another row of the K0_OF keys that beats `row` on valid_unseen (accuracy and macro-F1), same steps."""
+    unseen = results["valid_unseen"]["models"]
+    for other in K0_OF:
+        if other == row:
+            continue
+        for mine, theirs in comparable_pairs(row, other, notes):
+            if mine in unseen and theirs in unseen and all(
+                unseen[theirs][k] > unseen[mine][k] for k in ("accuracy", "macro_f1")
+            ):
+                return theirs
+    return None
+
+
+def not_run_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
+    """The configured rows without a number (named, with the reason where the results give one)."""
     done = {base_name(n) for n in results[SPLITS[0]]["models"]}
-    missing = [f"`{r}` (`configs/{ROWS[r]}`)" for r in ROWS if r not in done]
+    missing = []
+    for row in (r for r in ROWS if r not in done):
+        base = next((b for b, k0 in K0_OF.items() if k0 == row), None)
+        better = None if base is None or base not in done else _outscored_by(base, results, notes)
+        reason = (
+            f": its k=1 row `{base}` is not the best (`{better}` beats it on valid_unseen at the same "
+            "steps), so the k=0 variant was trained for the best row instead"
+            if better
+            else ": not enough CPU time on this shared machine"
+        )
+        missing.append(f"`{row}` (`configs/{ROWS[row]}`){reason}")
     if not missing:
         return []
     return [
-        "Rows configured but not trained with the CPU recipe here (not enough CPU time on this shared "
-        "machine; a recipe variant of a row, `row@tag`, is listed in the table when it ran): "
-        + ", ".join(missing)
+        "Rows configured but not trained with the CPU recipe here: "
+        + "; ".join(missing)
         + ". Their numbers come from the same command with `--rows`.",
         "",
     ]
@@ -270,7 +297,7 @@ def results_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
         "",
         *best_line(results),
         "",
-        *not_run_lines(results),
+        *not_run_lines(results, notes),
         (
             "The paper's rows use frames (and pre-trained or aligned CLIP weights); ours use none, so they "
             "are a reference point, not a like-for-like comparison."
