@@ -163,6 +163,11 @@ def modality_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
     return lines
 
 
+def beats(model: dict[str, Any], baseline: dict[str, Any]) -> bool:
+    """Whether a model's numbers beat a baseline's on both accuracy and macro-F1."""
+    return model["accuracy"] > baseline["accuracy"] and model["macro_f1"] > baseline["macro_f1"]
+
+
 def seed_lines(results: dict[str, Any]) -> list[str]:
     """Mean, standard deviation and range over the seeds of every row run with more than one seed."""
     models = results["valid_unseen"]["models"]
@@ -182,6 +187,12 @@ def seed_lines(results: dict[str, Any]) -> list[str]:
                 f"{statistics.mean(f1):.2f} +- {statistics.stdev(f1):.2f} (min {min(f1):.2f}, max "
                 f"{max(f1):.2f})"
             )
+        baselines = results["valid_unseen"]["baselines"].values()
+        beating = [n for n in names if all(beats(models[n], b) for b in baselines)]
+        lines.append(
+            f"- `{row}`: {len(beating)} of its {len(names)} seeds beat every action-history baseline on "
+            "valid_unseen on both accuracy and macro-F1."
+        )
     return lines or ["- only one seed was run per row (see below)."]
 
 
@@ -192,11 +203,7 @@ def best_line(results: dict[str, Any]) -> list[str]:
         unseen["models"], key=lambda n: unseen["models"][n]["accuracy"] + unseen["models"][n]["macro_f1"]
     )
     m = unseen["models"][best]
-    beaten = [
-        b
-        for b, v in unseen["baselines"].items()
-        if m["accuracy"] > v["accuracy"] and m["macro_f1"] > v["macro_f1"]
-    ]
+    beaten = [b for b, v in unseen["baselines"].items() if beats(m, v)]
     return [
         (
             f"Best on valid_unseen (accuracy + macro-F1): `{best}`, {pct(m['accuracy'])} / "
@@ -265,6 +272,32 @@ def runs_lines(notes: dict[str, Any]) -> list[str]:
             f"`{n['command']}` |"
         )
     return lines
+
+
+#: The CPU recipe's budget per row: training and evaluation on one core of this machine.
+BUDGET_SECONDS = 45 * 60
+
+
+def budget_lines(notes: dict[str, Any]) -> list[str]:
+    """Per row of the CPU recipe, train + eval seconds of its run at the lowest load, against the budget."""
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for name, n in notes.items():
+        if tag_of(name) is None and n.get("recipe") == "cpu":
+            runs.setdefault(row_of(name), []).append(n)
+    cells = []
+    for row in (r for r in ROWS if r in runs):
+        n = min(runs[row], key=lambda n: n.get("load_average_1min", 0))
+        total = n["train_seconds"] + n["eval_seconds"]
+        cells.append(
+            f"`{row}` {total / 60:.1f} min at load {n.get('load_average_1min', '-')} "
+            f"({'within' if total <= BUDGET_SECONDS else 'over'} {BUDGET_SECONDS // 60} min)"
+        )
+    return [
+        "Train + evaluation time of each row of the CPU recipe, from its run at the lowest 1-minute load "
+        "average (the 2 vCPUs were shared with other jobs; a higher load stretches the wall time): "
+        + "; ".join(cells)
+        + "."
+    ]
 
 
 def intro_lines(notes: dict[str, Any]) -> list[str]:
@@ -363,6 +396,8 @@ def recipe_lines(notes: dict[str, Any]) -> list[str]:
         ),
         "",
         *runs_lines(notes),
+        "",
+        *budget_lines(notes),
         "",
         (
             "The baselines come from the same script (`baselines()`: fitted on all train annotations' action "
