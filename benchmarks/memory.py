@@ -1,7 +1,9 @@
 """Peak resident memory of the training step at batch 16 and of the agent at ALFRED's longest episode.
 
-Each is measured in a fresh child process (`python -m benchmarks.memory train|agent`), whose peak RSS
-(`ru_maxrss`) is the figure, so the parent's other benchmarks do not count.
+Each is measured in a fresh child process (`python -m benchmarks.memory train|agent`), whose peak RSS is
+the figure, so the parent's other benchmarks do not count. The peak is the child's own high-water mark
+(`VmHWM` of /proc/self/status): Linux carries `ru_maxrss` over fork and exec, so there a child started by a
+large parent reports the parent's peak (which made both figures equal before).
 """
 
 from __future__ import annotations
@@ -10,12 +12,19 @@ import json
 import resource
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 from benchmarks.common import REPO
 
 
-def _peak_mib() -> float:
+def peak_rss_mib() -> float:
+    """This process's own peak resident memory, MiB (VmHWM; `ru_maxrss` where /proc is absent)."""
+    status = Path("/proc/self/status")
+    if status.is_file():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024  # kB
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -70,4 +79,4 @@ if __name__ == "__main__":
         raise SystemExit(
             f"usage: python -m benchmarks.memory train_step LENGTHS_JSON | agent STEPS; got {what!r}"
         )
-    print(json.dumps({"peak_rss_mib": round(_peak_mib(), 1)}))
+    print(json.dumps({"peak_rss_mib": round(peak_rss_mib(), 1)}))

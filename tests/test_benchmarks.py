@@ -70,3 +70,22 @@ def test_interleaved_runs_each_function_every_round_and_reports_medians() -> Non
     calls: list[str] = []
     t = interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, warmup=1)
     assert calls == ["a", "b"] * 4 and set(t) == {"a", "b"}
+
+
+def test_a_memory_child_reports_its_own_peak_not_its_large_parents(tmp_path: Path) -> None:
+    """Linux carries ru_maxrss over fork and exec: a child of a 1 GiB parent read it as its own peak."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    parent = (
+        "import subprocess, sys\n"
+        "ballast = bytearray(1 << 30)\n"
+        "ballast[:: 4096] = b'x' * len(ballast[:: 4096])\n"  # touch every page: 1 GiB resident
+        "child = 'from benchmarks.memory import peak_rss_mib; print(peak_rss_mib())'\n"
+        "print(subprocess.run([sys.executable, '-c', child], capture_output=True, text=True,"
+        " check=True).stdout)\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", parent], cwd=root, capture_output=True, text=True, check=True, timeout=300
+    )
+    assert float(run.stdout.split()[-1]) < 700, run.stdout

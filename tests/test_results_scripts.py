@@ -67,3 +67,14 @@ def test_results_md_is_what_the_committed_results_render() -> None:
     assert rendered == (ROOT / "RESULTS.md").read_text(), (
         "RESULTS.md differs from `python scripts/alfred_results_md.py`: regenerate it, never edit it by hand"
     )
+
+
+def test_readme_demo_section_is_what_the_committed_demo_run_renders() -> None:
+    import demo_readme
+
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index(demo_readme.SECTION_START) + len(demo_readme.SECTION_START)
+    body = readme[start : readme.index(demo_readme.SECTION_END, start)]
+    assert body == demo_readme.render_section(), (
+        "README's demo section differs from `python scripts/demo_readme.py`: regenerate it from results/demo/"
+    )
