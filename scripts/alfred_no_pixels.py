@@ -207,6 +207,18 @@ def cpu_model() -> str:
         return platform.processor() or "unknown"
 
 
+def code_commit() -> str | None:
+    """The git commit the run's code comes from (None outside a git checkout): numbers repeat per commit."""
+    try:
+        out = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out + ("+edits" if dirty else "")
+
+
 def torch_threads() -> int:
     """The intra-op threads torch used for this run (OMP_NUM_THREADS decides it)."""
     import torch
@@ -266,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                     "eval_seconds": round(time.perf_counter() - start, 1),
                     "cpu": cpu_model(),
                     "torch_threads": torch_threads(),
+                    "commit": code_commit(),
                     "load_average_1min": round(os.getloadavg()[0], 2),
                     "command": "python scripts/alfred_no_pixels.py " + " ".join(argv or sys.argv[1:]),
                 }

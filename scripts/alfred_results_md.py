@@ -261,15 +261,15 @@ def not_run_lines(results: dict[str, Any], notes: dict[str, Any]) -> list[str]:
 def runs_lines(notes: dict[str, Any]) -> list[str]:
     """The config, seed, steps, timings and command of every run."""
     lines = [
-        "| model | config | seed | steps | train s | eval s | torch threads | load at end | command |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| model | config | seed | steps | train s | eval s | threads | load at end | commit | command |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in ordered(notes):
         n = notes[name]
         lines.append(
             f"| `{name}` | `{n['config']}` | {n['seed']} | {n.get('max_steps')} | {n['train_seconds']} | "
             f"{n['eval_seconds']} | {n.get('torch_threads', '-')} | {n.get('load_average_1min', '-')} | "
-            f"`{n['command']}` |"
+            f"{n.get('commit') or '-'} | `{n['command']}` |"
         )
     return lines
 
@@ -396,6 +396,12 @@ def recipe_lines(notes: dict[str, Any]) -> list[str]:
         ),
         "",
         *runs_lines(notes),
+        "",
+        (
+            "A run's numbers repeat for the same commit and number of torch threads (a change of the "
+            "optimiser's implementation, for example, changes them); `commit` names the code "
+            "where it was recorded (`+edits`: uncommitted changes), `-` for runs made before it was."
+        ),
         "",
         *budget_lines(notes),
         "",
