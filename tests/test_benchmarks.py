@@ -73,14 +73,17 @@ def test_interleaved_runs_each_function_every_round_and_reports_medians() -> Non
 
 
 def test_a_memory_child_reports_its_own_peak_not_its_large_parents(tmp_path: Path) -> None:
-    """Linux carries ru_maxrss over fork and exec: a child of a 1 GiB parent read it as its own peak."""
+    """Linux carries ru_maxrss over fork and exec: a child of a 3 GiB parent read it as its own peak.
+
+    The child itself imports torch (about 0.5 to 0.8 GiB resident), far below the parent's 3 GiB.
+    """
     import subprocess
 
     root = Path(__file__).resolve().parent.parent
     parent = (
         "import subprocess, sys\n"
-        "ballast = bytearray(1 << 30)\n"
-        "ballast[:: 4096] = b'x' * len(ballast[:: 4096])\n"  # touch every page: 1 GiB resident
+        "ballast = bytearray(3 << 30)\n"
+        "ballast[:: 4096] = b'x' * len(ballast[:: 4096])\n"  # touch every page: 3 GiB resident
         "child = 'from benchmarks.memory import peak_rss_mib; print(peak_rss_mib())'\n"
         "print(subprocess.run([sys.executable, '-c', child], capture_output=True, text=True,"
         " check=True).stdout)\n"
@@ -88,4 +91,4 @@ def test_a_memory_child_reports_its_own_peak_not_its_large_parents(tmp_path: Pat
     run = subprocess.run(
         [sys.executable, "-c", parent], cwd=root, capture_output=True, text=True, check=True, timeout=300
     )
-    assert float(run.stdout.split()[-1]) < 700, run.stdout
+    assert float(run.stdout.split()[-1]) < 1536, run.stdout
