@@ -19,6 +19,8 @@ from typing import Any
 
 import yaml
 
+from liam_hf.commands.demo import SPLITS
+
 REPO = Path(__file__).resolve().parent.parent
 DEMO_RESULTS = REPO / "results" / "demo"
 RUN_FILES = ("results.md", "results.json", "demo_summary.json")
@@ -26,7 +28,6 @@ SECTION_START = "### The demo's numbers\n\n"
 SECTION_END = "The demo lets each step see all previous actions"
 #: Issue 12's goals for the demo: wall time, and the lead over every baseline in points.
 GOAL_SECONDS, GOAL_MARGIN_POINTS = 300, 2.0
-SPLITS = ("valid_seen", "valid_unseen")
 ABLATIONS = ("instructions of another episode", "frames blanked")
 
 

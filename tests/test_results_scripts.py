@@ -7,8 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-import yaml
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
@@ -17,7 +15,14 @@ import alfred_results_md  # noqa: E402
 
 
 def _uses_map(config_file: str) -> bool:
-    return bool(yaml.safe_load((ROOT / "configs" / config_file).read_text())["model"].get("use_map"))
+    """The row's resolved use_map: its config over its base, over LiamConfig's default."""
+    from liam_hf.modeling.configuration_liam import LiamConfig
+
+    from liam_hf.config_files import load_config
+    from liam_hf.training.config import TrainConfig
+
+    model = load_config(TrainConfig, ROOT / "configs" / config_file).model
+    return bool(model.get("use_map", LiamConfig().use_map))
 
 
 def test_exactly_the_rows_with_a_map_take_the_shorter_cpu_recipe() -> None:

@@ -195,21 +195,23 @@ def _with_frames(
     """
     pending: deque[tuple[Mapping[str, Any], Future | None]] = deque()
     last_key: Any = None
+
+    def oldest() -> tuple[Mapping[str, Any], _TrialFrames | None]:
+        row, job = pending.popleft()
+        return row, None if job is None else job.result()
+
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="liam-feature-frames") as pool:
         try:
             for row in rows:
-                key = _trial_key(row)
-                job = None
+                key, job = _trial_key(row), None
                 if key != last_key:
                     last_key = key
                     job = pool.submit(_prepare_frames, processor, list(row.get("frames") or []))
                 pending.append((row, job))
                 if len(pending) > 1:
-                    earlier, earlier_job = pending.popleft()
-                    yield earlier, None if earlier_job is None else earlier_job.result()
+                    yield oldest()
             while pending:
-                earlier, earlier_job = pending.popleft()
-                yield earlier, None if earlier_job is None else earlier_job.result()
+                yield oldest()
         finally:
             for _, job in pending:  # stopped early (an error): no work left behind
                 if job is not None:
