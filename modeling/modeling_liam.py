@@ -226,6 +226,47 @@ def encode_text_tokens(clip: nn.Module, input_ids: torch.Tensor) -> torch.Tensor
 # =================================================================================================
 
 
+#: Dropout masks on CPU come from 16-bit draws: p is rounded to a multiple of 2**-16.
+_MASK_LEVELS = 1 << 16
+
+
+def _cpu_keep_mask(shape: torch.Size, drop_levels: int) -> torch.Tensor:
+    """Bool mask of `shape`, each element kept with probability 1 - drop_levels / 2**16.
+
+    Four 16-bit draws per 64-bit word of numpy's PCG64, seeded by one draw of torch's default generator (so
+    `torch.manual_seed` repeats the masks): faster than torch's CPU bernoulli (one mt19937 draw per element).
+    """
+    import numpy as np
+
+    numel = math.prod(shape)
+    seed = int(torch.randint(0, 1 << 62, (1,)).item())
+    words = np.random.Generator(np.random.PCG64(seed)).bit_generator.random_raw((numel + 3) // 4)
+    draws = torch.from_numpy(words.view(np.int16)[:numel]).view(shape)  # uniform over [-2**15, 2**15)
+    return draws >= drop_levels - _MASK_LEVELS // 2
+
+
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """`F.dropout`, with the mask drawn by `_cpu_keep_mask` on CPU (F.dropout's own elsewhere).
+
+    On CPU the drop probability is p rounded to a multiple of 2**-16 (0.1 -> 0.100006) and kept elements are
+    scaled by 1 / (1 - that), so the expectation is unchanged. Evaluation (training=False) is the identity.
+    """
+    if not training or p == 0.0:
+        return x
+    drop_levels = round(p * _MASK_LEVELS)
+    if x.device.type != "cpu" or not 0 < drop_levels < _MASK_LEVELS:
+        return F.dropout(x, p, training=True)
+    scale = _MASK_LEVELS / (_MASK_LEVELS - drop_levels)
+    return x * _cpu_keep_mask(x.shape, drop_levels).to(x.dtype).mul_(scale)  # one float mask, saved once
+
+
+class LiamDropout(nn.Dropout):
+    """nn.Dropout through `dropout` (its faster CPU mask); same `p`, no parameters, identity in eval mode."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return dropout(x, self.p, self.training)
+
+
 class LiamAdapter(nn.Module):
     """CLIP feature -> hidden: `GELU(Linear(d, h))` plus `LN(Dropout(Linear(GELU(Linear(d, 256)))))`."""
 
@@ -235,7 +276,7 @@ class LiamAdapter(nn.Module):
         self.down = nn.Linear(in_dim, config.adapter_hidden_size)
         self.up = nn.Linear(config.adapter_hidden_size, config.hidden_size)
         self.act = nn.GELU()
-        self.dropout = nn.Dropout(config.adapter_dropout)
+        self.dropout = LiamDropout(config.adapter_dropout)
         self.norm = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
@@ -449,16 +490,18 @@ class LiamAttention(nn.Module):
         if past_key is not None:
             key = torch.cat([past_key, key], dim=2)
             value = torch.cat([past_value, value], dim=2)
-        dropout = self.dropout if self.training else 0.0
+        drop = self.dropout if self.training else 0.0
         weights = None
-        if eager:
+        # training on CPU with attention dropout: SDPA would take its math path with torch's slower mask
+        if eager or (drop > 0 and query.device.type == "cpu"):
             scores = (query @ key.transpose(-1, -2)) / math.sqrt(self.head_dim)
             scores = scores.masked_fill(~attention_mask.unsqueeze(1), float("-inf"))
-            weights = torch.softmax(scores.float(), dim=-1).to(query.dtype)
-            out = F.dropout(weights, p=dropout, training=self.training) @ value
+            probs = torch.softmax(scores.float(), dim=-1).to(query.dtype)
+            weights = probs if eager else None
+            out = dropout(probs, drop, self.training) @ value
         else:
             out = F.scaled_dot_product_attention(
-                query, key, value, attn_mask=attention_mask.unsqueeze(1), dropout_p=dropout
+                query, key, value, attn_mask=attention_mask.unsqueeze(1), dropout_p=drop
             )
         out = out.transpose(1, 2).reshape(batch, length, width)
         return self.out_proj(out), key, value, weights
@@ -475,9 +518,9 @@ class LiamEncoderLayer(nn.Module):
         self.fc2 = nn.Linear(config.intermediate_size, config.hidden_size)
         self.norm2 = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
         self.act = ACT2FN[config.hidden_act]
-        self.dropout = nn.Dropout(config.dropout)
-        self.dropout1 = nn.Dropout(config.dropout)
-        self.dropout2 = nn.Dropout(config.dropout)
+        self.dropout = LiamDropout(config.dropout)
+        self.dropout1 = LiamDropout(config.dropout)
+        self.dropout2 = LiamDropout(config.dropout)
 
     def forward(
         self,
@@ -1135,7 +1178,7 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         self.map_encoder = LiamMapEncoder(config) if config.use_map else None
         self.token_type_embeddings = nn.Embedding(4, h)
         self.embed_norm = nn.LayerNorm(h, eps=config.layer_norm_eps)
-        self.embed_dropout = nn.Dropout(config.dropout)
+        self.embed_dropout = LiamDropout(config.dropout)
         self.layers = nn.ModuleList([LiamEncoderLayer(config) for _ in range(config.num_hidden_layers)])
         self.action_head = nn.Linear(h, h)
         self.action_decoder = nn.Linear(h, config.num_actions, bias=False)
