@@ -13,8 +13,9 @@ import torch
 from PIL import Image
 from training_utils import synthetic_root, tiny_train_config
 
+from liam_hf.data import frames as frames_module
 from liam_hf.data.collators import EpisodeCollator, PairCollator, decode_frame
-from liam_hf.data.frames import PIXELS, PixelCache, frame_key
+from liam_hf.data.frames import PIXELS, PixelCache, decode_and_preprocess, frame_key
 from liam_hf.data.rows import load_rows
 from liam_hf.training.trainer import build_model, rows_by_index
 
@@ -46,6 +47,53 @@ def test_cached_pixels_equal_the_processors(data) -> None:
     mixed = cache.pixels(processor, [frames[0], _png((1, 2, 3)), np.zeros((30, 40, 3), np.uint8)])
     assert torch.equal(mixed[0], expected[0]) and len(cache.items) == 6  # arrays are not cached
     assert torch.equal(mixed[2], processor.preprocess_images([Image.new("RGB", (40, 30))])[0])
+
+
+def test_parallel_decoding_equals_one_call_in_order(data, monkeypatch) -> None:
+    """Chunks decoded on several threads give the processor's values of the whole list, in its order."""
+    processor, rows = data
+    frames = [f for row in rows for f in row["frames"]][:23]  # not a multiple of the chunk size
+    expected = processor.preprocess_images([decode_frame(f) for f in frames])
+    monkeypatch.setattr(frames_module.os, "cpu_count", lambda: 3)
+    threads = set()
+    decode = frames_module.decode_frame
+
+    def spy(frame):
+        threads.add(frames_module.threading.current_thread().name)
+        return decode(frame)
+
+    monkeypatch.setattr(frames_module, "decode_frame", spy)
+    assert torch.equal(decode_and_preprocess(processor, frames), expected)
+    assert len(threads) > 1 and all(name.startswith("liam-decode") for name in threads)
+
+
+def test_a_bad_frame_in_a_parallel_chunk_raises_its_own_error(data) -> None:
+    processor, rows = data
+    frames = list(rows[0]["frames"][:12]) + [{"bytes": b"not a png", "path": None}]
+    with pytest.raises(Exception, match="cannot identify image file"):
+        decode_and_preprocess(processor, frames)
+
+
+def _decode_in_child(processor, frames, queue) -> None:
+    queue.put(decode_and_preprocess(processor, frames).shape)
+
+
+def test_a_forked_worker_decodes_with_its_own_threads(data) -> None:
+    """A DataLoader worker forked after the parent's pool started must not wait on the parent's threads."""
+    import multiprocessing
+
+    processor, rows = data
+    frames = list(rows[0]["frames"][:16])
+    expected = decode_and_preprocess(processor, frames).shape  # the parent's pool now exists
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_decode_in_child, args=(processor, frames, queue))
+    child.start()
+    child.join(timeout=60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0 and queue.get(timeout=5) == expected
 
 
 def test_same_bytes_same_key_and_the_size_bound(data) -> None:

@@ -13,7 +13,9 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -80,11 +82,11 @@ class PixelCache:
         out: list[torch.Tensor | None] = [None if k is None else self.items.get((transform, k)) for k in keys]
         missing = [i for i, x in enumerate(out) if x is None]
         if len(missing) == len(frames):  # nothing cached (or no frames): one batch, no copies
-            fresh = _preprocess(processor, [decode_frame(f) for f in frames])
+            fresh = decode_and_preprocess(processor, frames)
             self._store(transform, keys, range(len(frames)), fresh)
             return fresh
         if missing:
-            fresh = _preprocess(processor, [decode_frame(frames[i]) for i in missing])
+            fresh = decode_and_preprocess(processor, [frames[i] for i in missing])
             self._store(transform, keys, missing, fresh)
             for i, px in zip(missing, fresh, strict=True):
                 out[i] = px
@@ -100,6 +102,44 @@ class PixelCache:
 def _preprocess(processor: Any, images: list[Image.Image]) -> torch.Tensor:
     pixels = processor.preprocess_images(images)
     return pixels if isinstance(pixels, torch.Tensor) else torch.as_tensor(np.asarray(pixels))
+
+
+#: Frames per thread below which decoding stays on the calling thread (the agent's one frame per step).
+MIN_FRAMES_PER_THREAD = 4
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _decode_pool() -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="liam-decode")
+        return _POOL
+
+
+def _forget_pool_after_fork() -> None:
+    """A forked child (a DataLoader worker) has none of the parent's threads: it starts its own pool."""
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
+def decode_and_preprocess(processor: Any, frames: Sequence[Any]) -> torch.Tensor:
+    """``processor.preprocess_images`` of the decoded frames, (N, 3, S, S), in chunks on every core.
+
+    PNG / JPEG decoding and PIL resizing release the GIL, so chunks run in parallel threads. The
+    preprocessing is per frame, so the values equal one call on the whole list.
+    """
+    workers = min(os.cpu_count() or 1, len(frames) // MIN_FRAMES_PER_THREAD)
+    if workers < 2:
+        return _preprocess(processor, [decode_frame(f) for f in frames])
+    size = -(-len(frames) // workers)
+    chunks = [frames[i : i + size] for i in range(0, len(frames), size)]
+    parts = _decode_pool().map(lambda chunk: _preprocess(processor, [decode_frame(f) for f in chunk]), chunks)
+    return torch.cat(list(parts))
 
 
 #: The process's cache (training stages, the feature cache and evaluation share it).
