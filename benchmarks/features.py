@@ -7,6 +7,9 @@ before, as `liam train` builds it before the feature cache), write the Arrow cac
 empty in-memory frame cache, as a fresh process does. The reference encodes the same number of
 already-preprocessed frames with `get_image_features` at the same batch size. `efficiency` is the
 pipeline's frames per second over the reference's.
+
+Beside it, decoding and preprocessing every frame on the calling thread against `decode_and_preprocess`
+(chunks on every core; the frame cache's path for a miss), same frames, interleaved: `decode_speedup`.
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ def measure(trials: int, repeats: int) -> dict[str, Any]:
                 model.get_image_features(pixels[i : i + BATCH])
 
         t = interleaved({"pipeline": pipeline, "bare": bare}, repeats, warmup=0)
+        decoding = _decode_speedup(processor, [f for r in rows for f in r["frames"]], repeats)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return {
@@ -74,4 +78,24 @@ def measure(trials: int, repeats: int) -> dict[str, Any]:
         "pipeline_frames_per_s": frames / t["pipeline"],
         "bare_encode_image_frames_per_s": frames / t["bare"],
         "batch_size": BATCH,
+        **decoding,
+    }
+
+
+def _decode_speedup(processor: Any, frames: list[Any], repeats: int) -> dict[str, Any]:
+    """Frames per second decoded + preprocessed on one thread and on every core, and whether they agree."""
+    from liam_hf.data.frames import decode_and_preprocess, decode_frame
+
+    def one_thread() -> torch.Tensor:
+        return processor.preprocess_images([decode_frame(f) for f in frames])
+
+    def all_cores() -> torch.Tensor:
+        return decode_and_preprocess(processor, frames)
+
+    t = interleaved({"one_thread": one_thread, "all_cores": all_cores}, repeats)
+    return {
+        "decode_one_thread_frames_per_s": len(frames) / t["one_thread"],
+        "decode_all_cores_frames_per_s": len(frames) / t["all_cores"],
+        "decode_speedup": t["one_thread"] / t["all_cores"],
+        "decode_outputs_equal": bool(torch.equal(one_thread(), all_cores())),
     }

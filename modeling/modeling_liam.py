@@ -494,7 +494,7 @@ class LiamAttention(nn.Module):
         weights = None
         # training on CPU with attention dropout: SDPA would take its math path with torch's slower mask
         if eager or (drop > 0 and query.device.type == "cpu"):
-            scores = (query @ key.transpose(-1, -2)) / math.sqrt(self.head_dim)
+            scores = (query / math.sqrt(self.head_dim)) @ key.transpose(-1, -2)  # scale T x d, not T x T
             scores = scores.masked_fill(~attention_mask.unsqueeze(1), float("-inf"))
             probs = torch.softmax(scores.float(), dim=-1).to(query.dtype)
             weights = probs if eager else None
