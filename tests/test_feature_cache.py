@@ -307,3 +307,39 @@ def test_an_undecodable_frame_fails_the_build_with_its_own_error(rows, processor
     with pytest.raises(UnidentifiedImageError):
         build_feature_cache(bad, FakeEncoder(), processor, tmp_path / "cache")
     assert list(tmp_path.iterdir()) == []
+
+
+def _cache_rows_of(lengths: list[int], dim: int, seed: int) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    return [
+        {
+            "task_id": f"t{seed}-{i}", "trial": f"trial{seed}-{i}", "split": "train", "annotation_index": 0,
+            "content": "x", "text_embeds": rng.random((2 + i % 3, dim), dtype=np.float32),
+            "image_embeds": rng.random((n, dim), dtype=np.float32),
+        }  # fmt: skip
+        for i, n in enumerate(lengths)
+    ]
+
+
+def test_lookup_reads_the_arrow_buffers_as_datasets_formats_them():
+    """Rows read from the column buffers equal datasets' numpy rows: chunks, empty rows, a selection."""
+    import datasets
+
+    from liam_hf.data.feature_cache import cache_features
+
+    parts = [
+        datasets.Dataset.from_list(_cache_rows_of(lengths, 8, seed), features=cache_features(8))
+        for seed, lengths in enumerate([[3, 0, 5], [1, 7]])
+    ]
+    cache = datasets.concatenate_datasets(parts)
+    assert cache.data.table.column("image_embeds").num_chunks == 2
+    for view in (cache, cache.select([4, 0, 2])):
+        lookup, rows = FeatureLookup(view), view.with_format("numpy")
+        for i in range(len(view)):
+            got = lookup(view[i])
+            for name in ("text_embeds", "image_embeds"):
+                want = rows[i][name].reshape(-1, 8)
+                assert got[name].dtype == np.float32 and np.array_equal(got[name], want), (i, name)
+        got["image_embeds"][...] = 0  # the caller's own copy
+        last = len(view) - 1
+        assert np.array_equal(lookup(view[last])["image_embeds"], rows[last]["image_embeds"].reshape(-1, 8))

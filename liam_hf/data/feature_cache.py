@@ -369,6 +369,35 @@ def load_feature_cache(
     return datasets.load_from_disk(str(Path(path) / "data"))
 
 
+class _MatrixColumn:
+    """Rows of an (n, None, D) float32 Array2D column as (T, D) numpy views of the Arrow buffers.
+
+    datasets' numpy formatting converts such a row list by list (about a millisecond a row); here a row is
+    copied from a slice of its chunk's flat values, found by the chunk's two offset arrays.
+    """
+
+    def __init__(self, cache: datasets.Dataset, name: str) -> None:
+        self.dim = int(cache.features[name].shape[1])
+        self.chunks, starts = [], [0]
+        for chunk in cache.data.table.column(name).chunks:
+            storage = chunk.storage  # list<list<float>>: rows of frames of D values
+            if storage.null_count or storage.values.null_count:
+                raise ValueError(f"feature cache column {name!r} holds missing rows")
+            rows_at = storage.offsets.to_numpy()
+            values_at = storage.values.offsets.to_numpy()
+            flat = storage.values.values.to_numpy(zero_copy_only=False)
+            self.chunks.append((rows_at, values_at, flat))
+            starts.append(starts[-1] + len(chunk))
+        self.starts = np.asarray(starts)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        c = int(np.searchsorted(self.starts, i, side="right")) - 1
+        rows_at, values_at, flat = self.chunks[c]
+        j = i - int(self.starts[c])
+        begin, end = values_at[rows_at[j]], values_at[rows_at[j + 1]]
+        return flat[begin:end].reshape(-1, self.dim).copy()  # the caller's own array, not the cache's buffer
+
+
 class FeatureLookup:
     """Cached features of a row, found by (split, trial, annotation_index).
 
@@ -376,7 +405,9 @@ class FeatureLookup:
     """
 
     def __init__(self, cache: datasets.Dataset) -> None:
-        self.cache = cache.with_format("numpy", columns=["text_embeds", "image_embeds"])
+        if cache._indices is not None:  # a selection or shuffle: rows in the order it shows them
+            cache = cache.flatten_indices()
+        self.columns = {name: _MatrixColumn(cache, name) for name in ("text_embeds", "image_embeds")}
         keys = cache.select_columns(["split", "trial", "annotation_index", "content"])
         self.index = {(r["split"], r["trial"], int(r["annotation_index"])): i for i, r in enumerate(keys)}
         self.content = list(keys["content"])
@@ -410,11 +441,8 @@ class FeatureLookup:
         key = self.key(row)
         if key not in self.index:
             raise KeyError(f"no cached features for {key} (split, trial, annotation_index)")
-        item = self.cache[self.index[key]]
-        return {
-            "text_embeds": np.asarray(item["text_embeds"], np.float32),
-            "image_embeds": np.asarray(item["image_embeds"], np.float32),
-        }
+        i = self.index[key]
+        return {name: column[i] for name, column in self.columns.items()}
 
     def batch(
         self,
