@@ -370,7 +370,7 @@ def load_feature_cache(
 
 
 class _MatrixColumn:
-    """Rows of an (n, None, D) float32 Array2D column as (T, D) numpy views of the Arrow buffers.
+    """Rows of an (n, None, D) float32 Array2D column as (T, D) numpy arrays, read from the Arrow buffers.
 
     datasets' numpy formatting converts such a row list by list (about a millisecond a row); here a row is
     copied from a slice of its chunk's flat values, found by the chunk's two offset arrays.
