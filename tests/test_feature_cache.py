@@ -343,3 +343,37 @@ def test_lookup_reads_the_arrow_buffers_as_datasets_formats_them():
         got["image_embeds"][...] = 0  # the caller's own copy
         last = len(view) - 1
         assert np.array_equal(lookup(view[last])["image_embeds"], rows[last]["image_embeds"].reshape(-1, 8))
+
+
+def test_coverage_reads_each_shared_frame_file_once(rows, processor, tmp_path: Path, monkeypatch) -> None:
+    """A trial's annotation rows share its frame files: the coverage check hashes each file once."""
+    import datasets
+
+    from liam_hf.data import feature_cache
+
+    enc = FakeEncoder()
+    undecoded = rows.cast_column("frames", datasets.List(datasets.Image(decode=False)))
+    cache = build_feature_cache(undecoded, enc, processor, tmp_path / "c")
+    lookup = FeatureLookup(load_feature_cache(cache, enc.clip_fingerprint()))
+    reads, read = [], feature_cache._frame_bytes
+    monkeypatch.setattr(feature_cache, "_frame_bytes", lambda f: reads.append(f["path"]) or read(f))
+    assert lookup.uncovered(undecoded) == []
+    files = [f["path"] for r in undecoded if r["annotation_index"] == 0 for f in r["frames"]]
+    assert len(files) > 0 and sorted(reads) == sorted(files)  # two annotation rows of trial 000, read once
+
+
+def test_a_training_start_checks_an_existing_cache_once(tmp_path_factory, tmp_path: Path, monkeypatch):
+    """With a matching cache in place, training checks its coverage (which hashes every frame) once."""
+    from training_utils import synthetic_root, tiny_train_config
+
+    from liam_hf.training.trainer import train
+
+    cfg = tiny_train_config(
+        synthetic_root(tmp_path_factory), tmp_path / "run", max_episodes=12, max_steps=6,
+        mixed_precision="no", use_feature_cache="auto", overwrite=True,
+    )  # fmt: skip
+    train(cfg)  # two passes over 12 rows: builds the cache
+    checks, check = [], FeatureLookup.uncovered
+    monkeypatch.setattr(FeatureLookup, "uncovered", lambda self, rows: checks.append(1) or check(self, rows))
+    train(cfg)
+    assert len(checks) == 1

@@ -95,7 +95,21 @@ def _frame_bytes(frame: Any) -> bytes:
 
 def content_digest(row: Mapping[str, Any]) -> str:
     """sha256 over a row's instruction (goal, steps) and the sha256 of each frame's bytes, in order."""
-    return _digest_with(row, [hashlib.sha256(_frame_bytes(f)).digest() for f in row.get("frames") or []])
+    return _digest_with(row, _frame_hashes(row.get("frames") or []))
+
+
+def _frame_hashes(frames: Sequence[Any]) -> list[bytes]:
+    return [hashlib.sha256(_frame_bytes(f)).digest() for f in frames]
+
+
+def _frame_files(frames: Sequence[Any]) -> tuple[str, ...] | None:
+    """The files of frames given only by path (a trial's annotation rows share them), else None."""
+    paths = []
+    for f in frames:
+        if not isinstance(f, Mapping) or f.get("bytes") or not f.get("path"):
+            return None
+        paths.append(str(f["path"]))
+    return tuple(paths)
 
 
 def _to_numpy(x: Any) -> np.ndarray:
@@ -422,11 +436,22 @@ class FeatureLookup:
 
         Absent, or cached from other content (instruction or frames changed since the cache was built).
         """
-        out = []
+        out, hashed = [], {}  # the frame hashes of each file list, read once (a trial's annotations share it)
         for row in rows:
             key = self.key(row)
             i = self.index.get(key)
-            if i is None or self.content[i] != content_digest(row):
+            if i is None:
+                out.append(key)
+                continue
+            frames = row.get("frames") or []
+            files = _frame_files(frames)
+            if files is None:
+                hashes = _frame_hashes(frames)
+            elif files in hashed:
+                hashes = hashed[files]
+            else:
+                hashes = hashed[files] = _frame_hashes(frames)
+            if self.content[i] != _digest_with(row, hashes):
                 out.append(key)
         return out
 

@@ -73,7 +73,11 @@ def text_features(model: Any, processor: Any, rows: Any, accelerator: Any = None
         return build()
 
 
-def _covered(path: Path, fingerprint: str, granularity: str, rows: Any, named: bool) -> bool:
+def _covering_lookup(path: Path, fingerprint: str, granularity: str, rows: Any, named: bool) -> Any:
+    """The lookup of the cache at `path` when it serves every row, else None.
+
+    Run once per training start: it hashes every frame of the rows.
+    """
     from liam_hf.data.feature_cache import (
         FORMAT_VERSION,
         FeatureLookup,
@@ -82,14 +86,14 @@ def _covered(path: Path, fingerprint: str, granularity: str, rows: Any, named: b
     )
 
     if not (path / "feature_cache.json").is_file():
-        return False
+        return None
     info = read_cache_info(path)
     if info.get("format_version") != FORMAT_VERSION:
-        return False
+        return None
     if named or info.get("fingerprint") == fingerprint:  # a named cache of another backbone raises here
         lookup = FeatureLookup(load_feature_cache(path, fingerprint, granularity=granularity))
-        return not lookup.uncovered(rows.select_columns(_ROW_COLUMNS))
-    return False
+        return None if lookup.uncovered(rows.select_columns(_ROW_COLUMNS)) else lookup
+    return None
 
 
 def feature_lookup(
@@ -119,32 +123,34 @@ def feature_lookup(
         return text
     fingerprint = model.clip_fingerprint(processor)
     path = cache_dir_for(cfg, fingerprint, granularity)
-    if not _covered(path, fingerprint, granularity, rows, bool(cfg.feature_cache)):
-        build = (
-            cfg.use_feature_cache == "always"
-            or cfg.feature_cache is not None
-            or (expected_passes is not None and expected_passes >= 2)
-        )
-        if not build:
-            logger.info("no matching feature cache for %s: computing CLIP features on the fly", path)
-            return None
-        dtype = torch.bfloat16 if resolve_precision(cfg.mixed_precision) == "bf16" else None
-        with accelerator.main_process_first():
-            if accelerator.is_main_process:
-                model.to(accelerator.device)
-                logger.info("building the feature cache %s (%d rows)", path, len(rows))
-                path.parent.mkdir(parents=True, exist_ok=True)
-                build_feature_cache(
-                    rows,
-                    model,
-                    processor,
-                    path,
-                    granularity=granularity,
-                    device=accelerator.device,
-                    autocast_dtype=dtype,
-                    overwrite=True,
-                    text_lookup=text,
-                )
+    lookup = _covering_lookup(path, fingerprint, granularity, rows, bool(cfg.feature_cache))
+    if lookup is not None:
+        return lookup
+    build = (
+        cfg.use_feature_cache == "always"
+        or cfg.feature_cache is not None
+        or (expected_passes is not None and expected_passes >= 2)
+    )
+    if not build:
+        logger.info("no matching feature cache for %s: computing CLIP features on the fly", path)
+        return None
+    dtype = torch.bfloat16 if resolve_precision(cfg.mixed_precision) == "bf16" else None
+    with accelerator.main_process_first():
+        if accelerator.is_main_process:
+            model.to(accelerator.device)
+            logger.info("building the feature cache %s (%d rows)", path, len(rows))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            build_feature_cache(
+                rows,
+                model,
+                processor,
+                path,
+                granularity=granularity,
+                device=accelerator.device,
+                autocast_dtype=dtype,
+                overwrite=True,
+                text_lookup=text,
+            )
     lookup = FeatureLookup(load_feature_cache(path, fingerprint, granularity=granularity))
     missing = lookup.uncovered(rows.select_columns(_ROW_COLUMNS))
     if missing:
