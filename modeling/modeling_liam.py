@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -236,8 +237,6 @@ def _cpu_keep_mask(shape: torch.Size, drop_levels: int) -> torch.Tensor:
     Four 16-bit draws per 64-bit word of numpy's PCG64, seeded by one draw of torch's default generator (so
     `torch.manual_seed` repeats the masks): faster than torch's CPU bernoulli (one mt19937 draw per element).
     """
-    import numpy as np
-
     numel = math.prod(shape)
     seed = int(torch.randint(0, 1 << 62, (1,)).item())
     words = np.random.Generator(np.random.PCG64(seed)).bit_generator.random_raw((numel + 3) // 4)

@@ -93,9 +93,19 @@ def _frame_bytes(frame: Any) -> bytes:
     return np.ascontiguousarray(frame).tobytes()
 
 
-def content_digest(row: Mapping[str, Any]) -> str:
-    """sha256 over a row's instruction (goal, steps) and the sha256 of each frame's bytes, in order."""
-    return _digest_with(row, _frame_hashes(row.get("frames") or []))
+def content_digest(row: Mapping[str, Any], memo: dict[tuple[str, ...], list[bytes]] | None = None) -> str:
+    """sha256 over a row's instruction (goal, steps) and the sha256 of each frame's bytes, in order.
+
+    ``memo`` (frame files -> their hashes), shared across calls, reads the files that rows share (a trial's
+    annotations) once; frames given by bytes or as images are hashed every time.
+    """
+    frames = row.get("frames") or []
+    files = _frame_files(frames) if memo is not None else None
+    if files is None:
+        return _digest_with(row, _frame_hashes(frames))
+    if files not in memo:
+        memo[files] = _frame_hashes(frames)
+    return _digest_with(row, memo[files])
 
 
 def _frame_hashes(frames: Sequence[Any]) -> list[bytes]:
@@ -436,22 +446,12 @@ class FeatureLookup:
 
         Absent, or cached from other content (instruction or frames changed since the cache was built).
         """
-        out, hashed = [], {}  # the frame hashes of each file list, read once (a trial's annotations share it)
+        out: list[tuple[str, str, int]] = []
+        memo: dict[tuple[str, ...], list[bytes]] = {}
         for row in rows:
             key = self.key(row)
             i = self.index.get(key)
-            if i is None:
-                out.append(key)
-                continue
-            frames = row.get("frames") or []
-            files = _frame_files(frames)
-            if files is None:
-                hashes = _frame_hashes(frames)
-            elif files in hashed:
-                hashes = hashed[files]
-            else:
-                hashes = hashed[files] = _frame_hashes(frames)
-            if self.content[i] != _digest_with(row, hashes):
+            if i is None or self.content[i] != content_digest(row, memo):
                 out.append(key)
         return out
 
