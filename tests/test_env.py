@@ -18,7 +18,7 @@ from PIL import Image
 
 from liam_hf.data import load_alfred, semantic_maps
 from liam_hf.synthetic import SyntheticAlfredEnv, generate_synthetic_alfred
-from liam_hf.synthetic.env import MAX_FAILURES, MAX_STEPS
+from liam_hf.synthetic.env import MAX_FAILURES, MAX_STEPS, OBS_ALWAYS
 
 #: 13 trials whose valid splits hold every task type, sliced pick-and-place included (asserted below).
 DATA = {"seed": 10, "num_train": 1, "num_valid": 6, "num_floor_plans": 2, "num_unseen_floor_plans": 2}
@@ -313,3 +313,36 @@ def test_observations_and_actions_fit_the_declared_spaces(world_data: Path) -> N
         assert env.observation_space.contains(obs)
         if terminated or truncated:
             obs, _ = env.reset()
+
+
+def test_an_environment_without_frame_and_map_plays_the_same_and_draws_only_on_render(
+    world_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`observation_keys` leaves out the frame and the map: same infos, no drawing until `render()`."""
+    import liam_hf.synthetic.env as env_module
+
+    drawn = []
+    render_image = env_module.render_image
+    monkeypatch.setattr(env_module, "render_image", lambda w: drawn.append(1) or render_image(w))
+    trial = _trials(world_data)[0]
+    full, blind = SyntheticAlfredEnv(trial), SyntheticAlfredEnv(trial, observation_keys=OBS_ALWAYS)
+    assert set(blind.observation_space.spaces) == set(OBS_ALWAYS)
+    assert full.reset()[1] == blind.reset()[1]
+    assert blind._episode.map is None
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        if full._episode.done:
+            break
+        action = {"action": int(rng.integers(12)), "object": int(rng.integers(1, 82))}
+        drawn.clear()
+        out_full, out_blind = full.step(action), blind.step(action)
+        assert len(drawn) == (1 if out_full[4]["action_success"] else 0)  # the full env's frame only
+        assert out_full[1:] == out_blind[1:]
+        assert set(out_blind[0]) == set(OBS_ALWAYS)
+        assert all(np.array_equal(out_full[0][k], out_blind[0][k]) for k in ("pose", "goal", "instructions"))
+        assert np.array_equal(blind.render(), out_full[0]["rgb"])
+
+
+def test_observation_keys_outside_the_observation_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"observation_keys must be a subset of \('rgb', "):
+        SyntheticAlfredEnv(observation_keys=("rgb", "depth"))

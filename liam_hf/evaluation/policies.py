@@ -31,10 +31,7 @@ from liam_hf.processing.processing_liam import (
     STOP_ACTION,
     action_id,
 )
-
-#: Observation keys the policies read (the environment's observation dictionary); the instruction lies
-#: under a row's keys, read by `instruction_of`.
-OBS_FRAME, OBS_MAP = "rgb", "semantic_map"
+from liam_hf.synthetic.env import OBS_FRAME, OBS_MAP
 
 
 @dataclass(frozen=True)
@@ -77,6 +74,9 @@ class BatchPolicy:
     """Base class: per-episode state in `self.state` (one entry per running episode, batch order)."""
 
     name = "policy"
+    #: The costly observation keys the policy reads (of the frame and the map): the rollout's environments
+    #: compute only these, besides the instruction.
+    reads: tuple[str, ...] = ()
 
     def __init__(self) -> None:
         self.state: list[Any] = []
@@ -220,6 +220,7 @@ class LiamPolicy(BatchPolicy):
         self.name = name
         config = agent.model.config
         self._use_images, self._use_map = bool(config.use_images), bool(config.use_map)
+        self.reads = (OBS_FRAME,) * self._use_images + (OBS_MAP,) * self._use_map
 
     def start(self, trials: Sequence[Trial], observations: Sequence[Mapping[str, Any]]) -> None:
         """Start the agent on the instruction of every episode."""

@@ -37,6 +37,7 @@ and each episode (`EpisodeRecord.to_json`):
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -55,7 +56,7 @@ from liam_hf.evaluation.policies import (
     Trial,
 )
 from liam_hf.processing.processing_liam import STOP_ACTION
-from liam_hf.synthetic.env import MAX_FAILURES, MAX_STEPS, SyntheticAlfredEnv
+from liam_hf.synthetic.env import MAX_FAILURES, MAX_STEPS, OBS_ALWAYS, OBS_FRAME, OBS_MAP, SyntheticAlfredEnv
 
 ROLLOUTS_FORMAT = "liam-rollouts/1"
 END_REASONS = ("stop", "failures", "max_steps", "model_context")
@@ -419,8 +420,9 @@ def rollout(cfg: RolloutConfig) -> dict[str, Any]:
         if cfg.map_object_classes is None:
             classes = list(train_cfg.get("map_object_classes", []))
 
-    def make_env() -> SyntheticAlfredEnv:
-        return SyntheticAlfredEnv(map_object_classes=classes)
+    def make_env(reads: tuple[str, ...] = (OBS_FRAME, OBS_MAP)) -> SyntheticAlfredEnv:
+        """An environment computing what a policy reading `reads` needs (and the instruction)."""
+        return SyntheticAlfredEnv(map_object_classes=classes, observation_keys=OBS_ALWAYS + reads)
 
     for split_trials in trials.values():  # a trial the environment cannot play fails here, not later
         make_env().reset(options={"trial": split_trials[0].env_trial})
@@ -430,7 +432,7 @@ def rollout(cfg: RolloutConfig) -> dict[str, Any]:
             records.setdefault(split, {})[policy.name] = run_policy(
                 policy,
                 split_trials,
-                make_env,
+                functools.partial(make_env, policy.reads),
                 num_envs=cfg.num_envs,
                 seed=cfg.seed,
                 progress_bar=cfg.progress_bar,

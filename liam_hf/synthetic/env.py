@@ -38,6 +38,12 @@ from liam_hf.synthetic.world import NAVIGATION, ActionFailed, World, things_from
 MAX_FAILURES = 10
 MAX_STEPS = 1000
 FRAME_SIZE = 300
+#: The observation dictionary's keys. The frame and the map cost most of a step; an environment made with
+#: ``observation_keys`` leaving them out neither renders (until ``render()``) nor builds the map.
+OBS_FRAME, OBS_MAP = "rgb", "semantic_map"
+OBSERVATION_KEYS = (OBS_FRAME, "goal", "instructions", "pose", OBS_MAP)
+#: What every observation holds, whatever ``observation_keys`` leaves out: the instruction and the pose.
+OBS_ALWAYS = ("goal", "instructions", "pose")
 _TEXT = spaces.Text(max_length=2000, charset=string.printable)
 
 
@@ -59,6 +65,10 @@ class SyntheticAlfredEnv(gym.Env):
     * ``pose``: float32 (4,), world x, z (metres), rotation and camera horizon (degrees, + looks down).
     * ``semantic_map``: float32 (4 + len(map_object_classes), R, R), R = ``map_resolution`` (60): what the
       agent has seen so far, rasterised as ``liam_hf.data.semantic_maps`` rasterises a dataset row.
+
+    ``observation_keys`` (default: all of ``OBSERVATION_KEYS``) picks the keys observations hold. A policy
+    that reads no frame (a blind baseline) runs faster without ``rgb``: the frame is then drawn only when
+    ``render()`` asks for it. Without ``semantic_map`` the map is not built at all.
 
     Action: a dict ``{"action": a, "object": o}``. ``a`` is one of the 12 ALFRED low actions or
     ``<<stop>>``, as a name (discrete ``MoveAhead_25`` or API ``MoveAhead``) or an id of the model's
@@ -96,9 +106,14 @@ class SyntheticAlfredEnv(gym.Env):
         max_steps: int = MAX_STEPS,
         max_failures: int = MAX_FAILURES,
         render_mode: str | None = "rgb_array",
+        observation_keys: tuple[str, ...] | list[str] = OBSERVATION_KEYS,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        if isinstance(observation_keys, str) or not set(observation_keys) <= set(OBSERVATION_KEYS):
+            raise ValueError(
+                f"observation_keys must be a subset of {OBSERVATION_KEYS}, got {observation_keys!r}"
+            )
         unknown = [c for c in map_object_classes if c not in OBJECT_TO_ID]
         if unknown:
             raise ValueError(f"map_object_classes: {unknown} are not in the 82-class vocabulary")
@@ -112,16 +127,16 @@ class SyntheticAlfredEnv(gym.Env):
         self.layouts_dir = layouts_dir
         self.map_object_classes = tuple(map_object_classes)
         self.map_resolution = map_resolution
+        self.observation_keys = tuple(k for k in OBSERVATION_KEYS if k in observation_keys)
         channels = NUM_BASE_CHANNELS + len(self.map_object_classes)
-        self.observation_space = spaces.Dict(
-            {
-                "rgb": spaces.Box(0, 255, (FRAME_SIZE, FRAME_SIZE, 3), np.uint8),
-                "goal": _TEXT,
-                "instructions": spaces.Sequence(_TEXT),
-                "pose": spaces.Box(-np.inf, np.inf, (4,), np.float32),
-                "semantic_map": spaces.Box(0.0, 1.0, (channels, map_resolution, map_resolution), np.float32),
-            }
-        )
+        spaces_by_key = {
+            "rgb": spaces.Box(0, 255, (FRAME_SIZE, FRAME_SIZE, 3), np.uint8),
+            "goal": _TEXT,
+            "instructions": spaces.Sequence(_TEXT),
+            "pose": spaces.Box(-np.inf, np.inf, (4,), np.float32),
+            "semantic_map": spaces.Box(0.0, 1.0, (channels, map_resolution, map_resolution), np.float32),
+        }
+        self.observation_space = spaces.Dict({k: spaces_by_key[k] for k in self.observation_keys})
         self.action_space = spaces.Dict(
             {"action": spaces.Discrete(NUM_REAL_ACTIONS), "object": spaces.Discrete(len(OBJECTS))}
         )
@@ -293,7 +308,12 @@ class _Episode:
         self.task_id = traj.get("task_id", "")
         self.expert_length = len(traj.get("plan", {}).get("low_actions", []))
         self.goal, self.steps_text = goal, steps
-        self.map = EpisodeMap(geometry, env.map_object_classes, env.map_resolution)
+        self.keys = env.observation_keys
+        self.map = (
+            EpisodeMap(geometry, env.map_object_classes, env.map_resolution)
+            if OBS_MAP in self.keys
+            else None
+        )
         self.max_steps, self.max_failures = env.max_steps, env.max_failures
         self.failures = self.steps = self.path_length = 0
         self.done, self.end_reason = False, ""
@@ -304,26 +324,34 @@ class _Episode:
             "action_success": True,
             "error": None,
         }
-        self._draw()
+        self._moved()
         met, total = goal_conditions(self.task_type, self.world, self.pddl)
         self.goal_met_at_start = met == total
 
-    def _draw(self) -> None:
+    def _moved(self) -> None:
+        """After a change of the world: the pose and the map now, the frame when it is next asked for."""
         w = self.world
         x, z = w.position
         self.pose = np.array([x, z, 90.0 * w.state[2], float(w.horizon)], dtype=np.float32)
-        self.frame = np.asarray(render_image(w), dtype=np.uint8)
-        self.semantic_map = self.map.observe(x, z, 90.0 * w.state[2], float(w.horizon))
+        self._frame: np.ndarray | None = None
+        if self.map is not None:
+            self.semantic_map = self.map.observe(x, z, 90.0 * w.state[2], float(w.horizon))
+
+    @property
+    def frame(self) -> np.ndarray:
+        """The current frame, drawn the first time it is asked for after a change."""
+        if self._frame is None:
+            self._frame = np.asarray(render_image(self.world), dtype=np.uint8)
+        return self._frame
 
     def observation(self) -> dict[str, Any]:
-        """The observation dict (copies, so callers may keep them)."""
-        return {
-            "rgb": self.frame.copy(),
-            "goal": self.goal,
-            "instructions": self.steps_text,
-            "pose": self.pose.copy(),
-            "semantic_map": self.semantic_map.copy(),
-        }
+        """The observation dict, the environment's ``observation_keys`` (copies, so callers may keep them)."""
+        out: dict[str, Any] = {"goal": self.goal, "instructions": self.steps_text, "pose": self.pose.copy()}
+        if OBS_FRAME in self.keys:
+            out[OBS_FRAME] = self.frame.copy()
+        if OBS_MAP in self.keys:
+            out[OBS_MAP] = self.semantic_map.copy()
+        return {k: out[k] for k in self.keys}
 
     def info(self) -> dict[str, Any]:
         """The info dict (class docstring of SyntheticAlfredEnv)."""
@@ -352,7 +380,7 @@ class _Episode:
             self.path_length += 1
             try:
                 self._act(name, cls)
-                self._draw()
+                self._moved()
             except ActionFailed as failure:
                 self.failures += 1
                 self.last.update(action_success=False, error=failure.reason)
