@@ -222,6 +222,8 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert "| LIAM |" in printed and "previous_action" in printed
     assert "Closed loop" in printed and summary["closed_loop_valid_unseen"]["expert"]["success_rate"] == 1.0
     assert summary["beats_every_baseline"]["valid_seen"], summary
+    trained = json.loads((tmp_path / "demo" / "train" / "training_config.json").read_text())
+    assert trained["group_by_length"] is True
     m = summary["matching_valid_seen"]
     assert m["image-action"]["i2a_accuracy"] > m["zero-shot"]["i2a_accuracy"] + 0.2
     assert m["triple"]["t2i_accuracy"] > m["zero-shot"]["t2i_accuracy"]

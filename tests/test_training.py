@@ -180,6 +180,44 @@ def test_plan_is_independent_of_process_count():
     assert one.micro_batch(0, 0, 0) != one.micro_batch(one.steps_per_epoch, 0, 0)
 
 
+def test_group_by_length_batches_similar_lengths_and_keeps_every_unit_once_per_epoch():
+    """group_by_length: each epoch still holds every unit once; a batch's lengths are close; seeded."""
+    rng = np.random.default_rng(0)
+    units, lengths = list(range(403)), rng.integers(5, 120, 403).tolist()
+    plain = BatchPlan(units, batch_size=4, accumulation=2, world_size=1, seed=3)
+    grouped = BatchPlan(units, batch_size=4, accumulation=2, world_size=1, seed=3, lengths=lengths)
+    again = BatchPlan(units, batch_size=4, accumulation=2, world_size=1, seed=3, lengths=lengths)
+    steps = grouped.steps_per_epoch
+
+    def padding(plan: BatchPlan, epoch: int) -> float:
+        """Padded length over real length of the epoch's micro-batches (1.0: no padding)."""
+        padded = real = 0
+        for s in range(epoch * steps, (epoch + 1) * steps - 1):  # the last global batch wraps around
+            for m in (0, 1):
+                batch = [lengths[u] for u in plan.micro_batch(s, 0, m)]
+                padded, real = padded + max(batch) * len(batch), real + sum(batch)
+        return padded / real
+
+    for epoch in (0, 1):
+        epoch_units = [
+            u
+            for s in range(epoch * steps, (epoch + 1) * steps)
+            for u in grouped.micro_batch(s, 0, 0) + grouped.micro_batch(s, 0, 1)
+        ]
+        assert sorted(epoch_units[:403]) == units  # every unit once, then the wrap-around
+        assert padding(grouped, epoch) < 1.05 < 1.3 < padding(plain, epoch)
+    assert [grouped.micro_batch(s, 0, 0) for s in range(2 * steps)] == [
+        again.micro_batch(s, 0, 0) for s in range(2 * steps)
+    ]
+    assert grouped.micro_batch(0, 0, 0) != grouped.micro_batch(steps, 0, 0)  # a new epoch reshuffles
+
+
+def test_group_by_length_is_refused_where_there_are_no_episodes_to_group():
+    for overrides in ({"stage": "image-action"}, {"stage": "train", "streaming": True}):
+        with pytest.raises(ConfigError, match="group_by_length groups whole episodes"):
+            load_config(TrainConfig, overrides={**overrides, "group_by_length": True, "max_steps": 5})
+
+
 def test_cosine_schedule():
     fn = cosine_lambda(total_steps=100, warmup_steps=10, min_ratio=0.1)
     assert fn(0) == pytest.approx(0.1) and fn(9) == pytest.approx(1.0)

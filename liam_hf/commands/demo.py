@@ -210,6 +210,9 @@ def _train_end_to_end(cfg: DemoConfig, out: Path, data: Path, tri: Any) -> Any:
             learning_rate=cfg.train_learning_rate,
             min_learning_rate=cfg.train_learning_rate / 10,
             weight_decay=0.01,
+            # episodes of similar length batched together: less padding, faster steps
+            # (benchmarks/group_by_length.py)
+            group_by_length=True,
             init_from=str(tri),
             model={"use_map": cfg.use_map},
         )

@@ -75,6 +75,11 @@ class TrainConfig:
         "per-process micro-batch (pairs for image-action, episodes otherwise)", default=None
     )
     gradient_accumulation_steps: int = _help("micro-batches per optimisation step", default=1)
+    group_by_length: bool = _help(
+        "batch episodes of similar length together, as transformers' group_by_length: less padding, faster "
+        "steps (train and triple stages, not streaming)",
+        default=False,
+    )
     learning_rate: float | None = _help("peak AdamW learning rate", default=None)
     min_learning_rate: float | None = _help("learning rate at the end of the cosine schedule", default=None)
     weight_decay: float | None = _help("AdamW weight decay", default=None)
@@ -144,6 +149,11 @@ class TrainConfig:
         if self.eval_steps and self.stage != "train":
             raise ConfigError(
                 f"eval_steps validates action prediction (stage train); stage is {self.stage!r}"
+            )
+        if self.group_by_length and (self.stage == "image-action" or self.streaming):
+            raise ConfigError(
+                "group_by_length groups whole episodes of a loaded dataset: not for stage image-action "
+                "(single frames) or streaming"
             )
         if len(set(self.map_object_classes)) != len(self.map_object_classes):
             raise ConfigError(f"map_object_classes has duplicates: {self.map_object_classes}")

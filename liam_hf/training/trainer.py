@@ -153,14 +153,34 @@ def check_rows(rows: Any, cfg: TrainConfig, where: str) -> None:
 
 # --- the batch plan -----------------------------------------------------------------------------------------
 
+#: group_by_length sorts by length within mega-batches of this many global batches (transformers' 50).
+GROUP_MEGA_BATCHES = 50
+
 
 class BatchPlan:
-    """Global data order: which units (row indices or (row, t) pairs) each micro-batch of each step holds."""
+    """Global data order: which units (row indices or (row, t) pairs) each micro-batch of each step holds.
 
-    def __init__(self, units: Sequence[Any], batch_size: int, accumulation: int, world_size: int, seed: int):
+    Each epoch is a seeded permutation of the units. With `lengths` (one per unit: group_by_length), the
+    permutation is cut into mega-batches of `GROUP_MEGA_BATCHES` global batches, each sorted by length, and
+    the global batches of the epoch are then shuffled: every micro-batch holds episodes of similar length, as
+    in transformers' LengthGroupedSampler.
+    """
+
+    def __init__(
+        self,
+        units: Sequence[Any],
+        batch_size: int,
+        accumulation: int,
+        world_size: int,
+        seed: int,
+        lengths: Sequence[int] | None = None,
+    ) -> None:
         if not units:
             raise DataError("no training samples")
+        if lengths is not None and len(lengths) != len(units):
+            raise ValueError(f"lengths: {len(lengths)} for {len(units)} units")
         self.units = list(units)
+        self.lengths = None if lengths is None else np.asarray(lengths)
         self.batch_size, self.accumulation, self.world_size, self.seed = (
             batch_size,
             accumulation,
@@ -174,8 +194,21 @@ class BatchPlan:
     def _permutation(self, epoch: int) -> np.ndarray:
         if self._perm is None or self._perm[0] != epoch:
             rng = np.random.default_rng([self.seed, epoch])
-            self._perm = (epoch, rng.permutation(len(self.units)))
+            perm = rng.permutation(len(self.units))
+            if self.lengths is not None:
+                perm = self._grouped(perm, rng)
+            self._perm = (epoch, perm)
         return self._perm[1]
+
+    def _grouped(self, perm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """`perm` sorted by length (longest first) in each mega-batch, then its global batches shuffled."""
+        mega = self.global_batch * GROUP_MEGA_BATCHES
+        chunks = [perm[s : s + mega] for s in range(0, len(perm), mega)]
+        ordered = np.concatenate([c[np.argsort(-self.lengths[c], kind="stable")] for c in chunks])
+        batches = [ordered[s : s + self.global_batch] for s in range(0, len(ordered), self.global_batch)]
+        full = [b for b in batches if len(b) == self.global_batch]
+        order = rng.permutation(len(full))
+        return np.concatenate([full[i] for i in order] + batches[len(full) :])
 
     def micro_batch(self, step: int, rank: int, micro: int) -> list[Any]:
         """Units of micro-batch `micro` (0..A-1) of process `rank` at optimisation step `step`."""
@@ -342,6 +375,8 @@ def _plan_info(plan: BatchPlan | None) -> dict[str, Any] | None:
         "global_batch": plan.global_batch,
         "steps_per_epoch": plan.steps_per_epoch,
         "seed": plan.seed,
+        # only when set, so checkpoints written before the option existed still resume
+        **({"group_by_length": True} if plan.lengths is not None else {}),
     }
 
 
@@ -452,7 +487,10 @@ def _batch_plan(cfg: TrainConfig, rows: Any, world: int) -> tuple[BatchPlan | No
         units = pair_index({"actions": rows["actions"], "num_frames": counts}, cfg.max_frames)
     else:
         units = list(range(len(rows)))
-    plan = BatchPlan(units, cfg.batch_size, cfg.gradient_accumulation_steps, world, cfg.seed)
+    lengths = None
+    if cfg.group_by_length:
+        lengths = [episode_length({"actions": a}, cfg.max_frames) for a in rows["actions"]]
+    plan = BatchPlan(units, cfg.batch_size, cfg.gradient_accumulation_steps, world, cfg.seed, lengths)
     return plan, cfg.max_steps or cfg.num_epochs * plan.steps_per_epoch
 
 
