@@ -36,6 +36,15 @@ def config_field(text: str, **kw: Any) -> Any:
 # --- type checking -------------------------------------------------------------------------------------
 
 
+def tqdm_disable(progress_bar: bool) -> bool | None:
+    """Tqdm's ``disable`` for a ``progress_bar`` option.
+
+    False hides the bar; True draws it only on a terminal (tqdm's None), so logs, pipes and CI output hold
+    no bar frames.
+    """
+    return None if progress_bar else True
+
+
 def _type_name(tp: Any) -> str:
     origin = get_origin(tp)
     if origin is Literal:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import json
+import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_liam_config
+from conftest import Terminal, tiny_liam_config
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import INTERACTION_ACTIONS, LiamProcessor
 
@@ -187,6 +189,15 @@ def test_random_policy_is_reproducible_and_independent_of_the_batching(make_poli
     assert [r.to_json() for r in one] == [r.to_json() for r in batched]
     assert success_metrics(one)["success_rate"] < 0.5
     assert all(r.end in END_REASONS for r in one)
+
+
+def test_progress_bars_draw_on_a_terminal_only(monkeypatch):
+    """progress_bar=True draws on a terminal and leaves a log or pipe clean; False draws nowhere."""
+    for stream, progress_bar, drawn in ((Terminal(), True, True), (io.StringIO(), True, False),
+                                        (Terminal(), False, False)):  # fmt: skip
+        monkeypatch.setattr(sys, "stderr", stream)
+        run_policy(ExpertPolicy(), make_trials(2), LineEnv, num_envs=2, progress_bar=progress_bar)
+        assert ("expert: 100%" in stream.getvalue()) is drawn, (progress_bar, drawn)
 
 
 def test_history_policy_uses_its_own_actions_and_the_most_frequent_object():

@@ -54,7 +54,7 @@ class EvalConfig:
         default=False,
     )
     seed: int = _help("seed for the matching batches' order", default=0)
-    progress_bar: bool = _help("show a progress bar", default=True)
+    progress_bar: bool = _help("show a progress bar (on a terminal)", default=True)
 
     def validate(self) -> None:
         """Ranges of every field (an empty --splits, batch_size 0, ... are errors naming the field)."""
@@ -86,7 +86,7 @@ class PredictConfig:
     map_object_classes: list[str] | None = _help(
         "object map channels (None: as saved with the model)", default=None
     )
-    progress_bar: bool = _help("show a progress bar", default=True)
+    progress_bar: bool = _help("show a progress bar (on a terminal)", default=True)
 
     def validate(self) -> None:
         """Ranges of every field (max_steps 0, an empty split name, ... are errors naming the field)."""
@@ -147,7 +147,7 @@ class RolloutConfig:
         "object map channels (None: as saved with the model's training config)", default=None
     )
     output_dir: str = _help("where rollouts.json and rollouts.md go", default="outputs/rollout")
-    progress_bar: bool = _help("show a progress bar per policy and split", default=True)
+    progress_bar: bool = _help("show a progress bar per policy and split (on a terminal)", default=True)
 
     def validate(self) -> None:
         """Refuse values the rollout cannot run with, naming the field (before any work)."""

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from liam_hf.config_files import ConfigError, check_writable_folder
+from liam_hf.config_files import ConfigError, check_writable_folder, tqdm_disable
 from liam_hf.data.collators import EpisodeCollator, PairCollator, pair_index
 from liam_hf.data.errors import DataError
 from liam_hf.data.rows import frame_counts, load_rows, require_frames
@@ -68,7 +68,7 @@ def teacher_forced_predictions(
     )
     truth, preds = [], []
     starts = range(0, len(rows), batch_size)
-    for start in tqdm(starts, desc="teacher-forced", unit="batch", disable=not progress_bar):
+    for start in tqdm(starts, desc="teacher-forced", unit="batch", disable=tqdm_disable(progress_bar)):
         batch_rows = [rows[i] for i in range(start, min(start + batch_size, len(rows)))]
         batch = collate(batch_rows)
         labels = batch.pop("labels")
@@ -308,7 +308,8 @@ def _predict_rows(
 
     config = agent.model.config
     out: dict[str, list[tuple[str, str]]] = {}
-    for i in tqdm(range(len(rows)), desc=f"predict {split}", unit="episode", disable=not cfg.progress_bar):
+    bar = tqdm_disable(cfg.progress_bar)
+    for i in tqdm(range(len(rows)), desc=f"predict {split}", unit="episode", disable=bar):
         row = rows[i]
         frames = row["frames"]
         if config.use_images and not frames:

@@ -45,6 +45,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from liam_hf.config_files import tqdm_disable
 from liam_hf.evaluation.config import RolloutConfig
 from liam_hf.evaluation.policies import (
     BatchPolicy,
@@ -244,7 +245,7 @@ def run_policy(
     envs = [make_env() for _ in range(min(num_envs, len(trials)))]
     records: list[EpisodeRecord] = []
     with tqdm(
-        total=len(trials), desc=description or policy.name, unit="episode", disable=not progress_bar
+        total=len(trials), desc=description or policy.name, unit="episode", disable=tqdm_disable(progress_bar)
     ) as bar:
         for batch in _chunks(trials, num_envs):
             records += _run_batch(policy, batch, envs, seed, lambda: bar.update(1))

@@ -100,7 +100,7 @@ class TrainConfig:
     save_total_limit: int | None = _help("keep at most this many checkpoints", default=2)
     logging_steps: int = _help("log loss / learning rate every N optimisation steps", default=10)
     log_with: Literal["tensorboard", "none"] = _help("experiment tracker", default="tensorboard")
-    progress_bar: bool = _help("show a tqdm bar with loss and throughput", default=True)
+    progress_bar: bool = _help("show a tqdm bar with loss and throughput (on a terminal)", default=True)
     resume: str | None = _help("resume from a checkpoint folder, or 'latest' in output_dir", default=None)
     overwrite: bool = _help(
         "replace an earlier run in output_dir (its checkpoints, log and model; feature_cache/ stays)",

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from liam_hf.config_files import ConfigError, config_to_dict, save_config
+from liam_hf.config_files import ConfigError, config_to_dict, save_config, tqdm_disable
 from liam_hf.data.alfred import hub_dataset_id
 from liam_hf.data.collators import EpisodeCollator, PairCollator, episode_length
 from liam_hf.data.errors import DataError
@@ -616,7 +616,7 @@ def _loop(run: _Run, batches: Iterator[dict[str, torch.Tensor]]) -> int:
     bar = tqdm(
         total=run.total_steps,
         initial=step,
-        disable=not (acc.is_main_process and cfg.progress_bar),
+        disable=tqdm_disable(acc.is_main_process and cfg.progress_bar),
         desc=f"{cfg.stage}",
         unit="step",
         dynamic_ncols=True,
