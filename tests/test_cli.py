@@ -193,22 +193,6 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
     assert card.count("## Results") == 1  # the evaluation's table (with baselines), once
 
 
-def test_a_demo_stage_trains_in_a_process_of_its_own(synth, tmp_path):
-    """`train_in_own_process` trains the stage as `python -m liam_hf.train` would, and a failure names it."""
-    from safetensors.torch import load_file
-    from training_utils import tiny_train_config
-
-    from liam_hf.commands.demo import train_in_own_process
-    from liam_hf.training.trainer import train
-
-    child = train_in_own_process(tiny_train_config(synth, tmp_path / "child", max_steps=2))
-    here = train(tiny_train_config(synth, tmp_path / "here", max_steps=2))
-    a, b = load_file(child / "model.safetensors"), load_file(here / "model.safetensors")
-    assert a.keys() == b.keys() and all((a[k] - b[k]).abs().max() < 1e-5 for k in a)  # same run, same weights
-    with pytest.raises(RuntimeError, match="the demo's train stage failed"):
-        train_in_own_process(tiny_train_config(tmp_path / "no-data", tmp_path / "bad", max_steps=2))
-
-
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     """`liam demo` on a fresh folder.

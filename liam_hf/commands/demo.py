@@ -11,16 +11,13 @@ from __future__ import annotations
 import copy
 import json
 import os
-import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from liam_hf.commands.configs import DemoConfig
-from liam_hf.config_files import load_config, save_config
+from liam_hf.config_files import load_config
 from liam_hf.evaluation.config import EvalConfig, RolloutConfig
 from liam_hf.training.config import TrainConfig
 
@@ -68,22 +65,6 @@ def _stage_config(cfg: DemoConfig, stage: str, out: Path, data: Path, **values: 
 
 
 SPLITS = ("valid_seen", "valid_unseen")
-
-
-def train_in_own_process(cfg: TrainConfig) -> Path:
-    """Run one training stage in a fresh process (`python -m liam_hf.train`); returns its model folder.
-
-    A stage trained in the process that ran the stage before it stepped measurably slower than in a process
-    of its own (benchmarks/BENCHMARKS.md); the cause was not found, so each stage gets a new process, as
-    `accelerate launch` would give it.
-    """
-    with tempfile.TemporaryDirectory(prefix="liam-demo-stage-") as folder:
-        config_file = Path(folder) / f"{cfg.stage}.json"
-        save_config(cfg, config_file)
-        done = subprocess.run([sys.executable, "-m", "liam_hf.train", "--config", str(config_file)])
-    if done.returncode:
-        raise RuntimeError(f"the demo's {cfg.stage} stage failed (exit status {done.returncode}); see above")
-    return Path(cfg.output_dir)
 
 
 def _evaluate(cfg: DemoConfig, model_path: Path, data: Path, out: Path) -> dict[str, Any]:
@@ -183,7 +164,7 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
     from liam_hf.data.rows import load_rows
     from liam_hf.evaluation.evaluate import matching_accuracies
     from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
-    from liam_hf.training.trainer import build_model
+    from liam_hf.training.trainer import build_model, train
 
     image_action = dict(PRETRAIN_SETTINGS["image-action"], max_steps=cfg.image_action_steps)
     ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data, **image_action)
@@ -198,11 +179,11 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
     lap("zero-shot matching", t)
 
     t = time.perf_counter()
-    ia = train_in_own_process(ia_cfg)
+    ia = train(ia_cfg)
     lap("pre-training, image-action", t)
     t = time.perf_counter()
     triple = dict(PRETRAIN_SETTINGS["triple"], max_steps=cfg.triple_steps, init_from=str(ia))
-    tri = train_in_own_process(_stage_config(cfg, "triple", out / "pretrain_triple", data, **triple))
+    tri = train(_stage_config(cfg, "triple", out / "pretrain_triple", data, **triple))
     lap("pre-training, triple", t)
     t = time.perf_counter()
     for name, path in (("image-action", ia), ("triple", tri)):
@@ -216,7 +197,9 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
 
 def _train_end_to_end(cfg: DemoConfig, out: Path, data: Path, tri: Any) -> Any:
     """End-to-end training from the triple stage (CLIP frozen); returns the model folder."""
-    return train_in_own_process(
+    from liam_hf.training.trainer import train
+
+    return train(
         _stage_config(
             cfg,
             "train",
