@@ -13,7 +13,7 @@ from conftest import Terminal, tiny_liam_config
 from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import INTERACTION_ACTIONS, LiamProcessor
 
-from liam_hf.agent import LiamAgent
+from liam_hf.agent import AgentStep, LiamAgent
 from liam_hf.evaluation.policies import (
     BatchPolicy,
     Decision,
@@ -262,6 +262,38 @@ def test_liam_policy_batched_equals_one_episode_at_a_time(tiny_liam):
     batched = run_policy(LiamPolicy(LiamAgent(model, processor)), trials, env, num_envs=3, progress_bar=False)
     assert [r.to_json() for r in one] == [r.to_json() for r in batched]
     assert all(r.policy == "liam" and 1 <= len(r.actions) <= 8 for r in one)
+
+
+def test_obstruction_evasion_changes_nothing_while_every_frame_changes(tiny_liam):
+    model, processor = tiny_liam
+    trials = make_trials(4)
+    def env() -> LineEnv:
+        return LineEnv(max_steps=8)  # a new frame after every step
+
+    plain = run_policy(LiamPolicy(LiamAgent(model, processor)), trials, env, num_envs=2, progress_bar=False)
+    evading = LiamPolicy(LiamAgent(model, processor), "liam_evade", evade_obstructions=True)
+    evaded = run_policy(evading, trials, env, num_envs=3, progress_bar=False)
+    assert [r.actions for r in plain] == [r.actions for r in evaded]
+    assert [r.objects for r in plain] == [r.objects for r in evaded]
+
+
+def test_obstruction_evasion_rules_out_what_left_the_frame_unchanged():
+    """Same frame after an action: the model's next best action instead, adding up; a new frame resets."""
+    from liam_hf.evaluation.policies import _Evasion
+
+    logits = torch.full((14,), -5.0)
+    logits[[4, 2, 0]] = torch.tensor([3.0, 2.0, 1.0])  # MoveAhead, then RotateLeft, then LookDown
+    step = AgentStep("MoveAhead_25", logits, "NoObject", 0.0, 0, action_id=4)
+    wall, elsewhere = np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8)
+    evasion = _Evasion()
+    assert [evasion.choose(wall, step) for _ in range(3)] == [4, 2, 0]
+    assert evasion.choose(elsewhere, step) == 4
+
+
+def test_obstruction_evasion_needs_a_model_that_reads_frames():
+    model = LiamForActionPrediction(tiny_liam_config(use_images=False, use_map=False))
+    with pytest.raises(ValueError, match="evade_obstructions compares frames"):
+        LiamPolicy(LiamAgent(model, LiamProcessor.from_config(model.config)), evade_obstructions=True)
 
 
 def test_an_episode_ends_when_the_policy_has_no_steps_left(tiny_liam):

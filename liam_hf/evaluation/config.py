@@ -112,7 +112,11 @@ PREDICT_RANGES = {
 
 
 #: Policies `liam rollout` runs: the model and the baselines, through the same loop.
-ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram")
+#: The rollout policies that run the model (liam_evade: with obstruction evasion).
+MODEL_POLICIES = ("liam", "liam_evade")
+ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram", "liam_evade")
+#: What `liam rollout` runs unless told otherwise (liam_evade, LIAM with obstruction evasion, on request).
+DEFAULT_ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram")
 
 
 @dataclass
@@ -130,8 +134,9 @@ class RolloutConfig:
     splits: list[str] = _help("splits to roll out", default_factory=lambda: ["valid_seen", "valid_unseen"])
     train_split: str = _help("split the n-gram policies are fitted on", default="train")
     policies: list[str] = _help(
-        f"policies to run, of {list(ROLLOUT_POLICIES)} (ngram: one per ngram_orders)",
-        default_factory=lambda: list(ROLLOUT_POLICIES),
+        f"policies to run, of {list(ROLLOUT_POLICIES)} (ngram: one per ngram_orders; liam_evade: LIAM "
+        "with obstruction evasion)",
+        default_factory=lambda: list(DEFAULT_ROLLOUT_POLICIES),
     )
     ngram_orders: list[int] = _help(
         "history lengths of the n-gram policies", default_factory=lambda: [1, 3, 5]
@@ -166,9 +171,11 @@ class RolloutConfig:
             raise ConfigError(f"max_episodes: expected >= 1 or none; got {self.max_episodes}")
         if "ngram" in self.policies and (not self.ngram_orders or any(k < 1 for k in self.ngram_orders)):
             raise ConfigError(f"ngram_orders: expected orders >= 1; got {self.ngram_orders}")
-        if "liam" in self.policies and not self.model_path:
+        model_policies = [p for p in self.policies if p in MODEL_POLICIES]
+        if model_policies and not self.model_path:
             raise ConfigError(
-                "model_path: not set (a saved LiamForActionPrediction folder), needed by policy 'liam'"
+                "model_path: not set (a saved LiamForActionPrediction folder), needed by policy "
+                f"{model_policies[0]!r}"
             )
         if not self.data_source:
             raise ConfigError("data_source: not set (a synthetic ALFRED folder written by the generator)")

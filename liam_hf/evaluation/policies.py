@@ -209,37 +209,80 @@ class HistoryPolicy(BatchPolicy):
 class LiamPolicy(BatchPolicy):
     """LiamAgent batched over the episodes (its own previous actions fed back), on the key/value cache.
 
+    With `evade_obstructions`, an action after which the frame did not change (a blocked move, an
+    interaction that failed: the environment leaves the frame as it was) is ruled out at the next step,
+    which takes the model's best other action (MOCA's obstruction evasion); the ruled-out actions add up
+    while the frame stays the same. The action taken is what the model is fed as the previous action.
+    Without it, the agent's own choice is taken and fed back.
+
     Args:
         agent: a LiamAgent (greedy, or sampling with its temperature and seed).
         name: the key its results are reported under.
+        evade_obstructions: rule out the action that left the frame unchanged (needs a model that reads
+            frames).
     """
 
-    def __init__(self, agent: Any, name: str = "liam") -> None:
+    def __init__(self, agent: Any, name: str = "liam", evade_obstructions: bool = False) -> None:
         super().__init__()
         self.agent = agent
         self.name = name
         config = agent.model.config
         self._use_images, self._use_map = bool(config.use_images), bool(config.use_map)
+        if evade_obstructions and not self._use_images:
+            raise ValueError("evade_obstructions compares frames; this model has use_images=False")
+        self.evade = evade_obstructions
         self.reads = (OBS_FRAME,) * self._use_images + (OBS_MAP,) * self._use_map
 
     def start(self, trials: Sequence[Trial], observations: Sequence[Mapping[str, Any]]) -> None:
         """Start the agent on the instruction of every episode."""
         self.agent.reset_batch([instruction_of(o) for o in observations])
+        self.state = [_Evasion() for _ in observations]
 
     def act(self, observations: Sequence[Mapping[str, Any]]) -> list[Decision]:
         """The agent's action and object of every episode, from the frame and map the model reads."""
         frames = [o[OBS_FRAME] for o in observations] if self._use_images else None
         maps = [o[OBS_MAP] for o in observations] if self._use_map else None
-        steps = self.agent.act_batch(frames, maps)
-        return [Decision(s.action, s.object if s.action in INTERACTION_ACTIONS else None) for s in steps]
+        taken = [e.taken for e in self.state] if self.evade and self.agent.step > 0 else None
+        steps = self.agent.act_batch(frames, maps, taken)
+        out = []
+        for p, step in enumerate(steps):
+            action = step.action
+            if self.evade:
+                action = ACTIONS[self.state[p].choose(frames[p], step)]
+            out.append(Decision(action, step.object if action in INTERACTION_ACTIONS else None))
+        return out
 
     def keep(self, positions: Sequence[int]) -> None:
         """Keep only the episodes at `positions` (finished ones are dropped)."""
         self.agent.keep(positions)
+        super().keep(positions)
 
     def steps_left(self) -> list[int]:
         """Steps each episode can still take within the model's max_position_embeddings."""
         return self.agent.steps_left()
+
+
+class _Evasion:
+    """One episode's obstruction evasion: the last frame, the action taken after it, the actions ruled out."""
+
+    def __init__(self) -> None:
+        self.frame: Any = None
+        self.taken: int | None = None
+        self.ruled_out: set[int] = set()
+
+    def choose(self, frame: Any, step: Any) -> int:
+        """The action id to take now: the model's, or its best other one if the frame did not change."""
+        if self.frame is not None and np.array_equal(np.asarray(frame), np.asarray(self.frame)):
+            self.ruled_out.add(self.taken)
+        else:
+            self.ruled_out.clear()
+        choice = step.action_id
+        if choice in self.ruled_out:
+            logits = step.action_logits[:NUM_REAL_ACTIONS].clone()
+            logits[sorted(self.ruled_out)] = -float("inf")
+            choice = int(logits.argmax())
+        self.frame, self.taken = frame, choice
+        return choice
 
 
 __all__ = [

@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from liam_hf.config_files import tqdm_disable
-from liam_hf.evaluation.config import RolloutConfig
+from liam_hf.evaluation.config import MODEL_POLICIES, RolloutConfig
 from liam_hf.evaluation.policies import (
     BatchPolicy,
     Decision,
@@ -382,11 +382,11 @@ def _policies(cfg: RolloutConfig, model: Any, processor: Any) -> list[BatchPolic
 
     out: list[BatchPolicy] = []
     for name in cfg.policies:
-        if name == "liam":
+        if name in MODEL_POLICIES:
             agent = LiamAgent(
                 model, processor, do_sample=cfg.sample, temperature=cfg.temperature, seed=cfg.seed
             )
-            out.append(LiamPolicy(agent))
+            out.append(LiamPolicy(agent, name, evade_obstructions=name == "liam_evade"))
         elif name == "expert":
             out.append(ExpertPolicy())
         elif name == "random":
@@ -411,7 +411,7 @@ def rollout(cfg: RolloutConfig) -> dict[str, Any]:
     trials = {split: load_trials(cfg.data_source, split, cfg.max_episodes) for split in cfg.splits}
     model = processor = None
     classes: list[str] = list(cfg.map_object_classes or [])
-    if "liam" in cfg.policies:
+    if set(MODEL_POLICIES) & set(cfg.policies):
         kind, model, processor, train_cfg = load_model(cfg.model_path)
         if kind != "action":
             raise CheckpointError(
