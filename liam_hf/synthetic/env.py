@@ -130,11 +130,11 @@ class SyntheticAlfredEnv(gym.Env):
         self.observation_keys = tuple(k for k in OBSERVATION_KEYS if k in observation_keys)
         channels = NUM_BASE_CHANNELS + len(self.map_object_classes)
         spaces_by_key = {
-            "rgb": spaces.Box(0, 255, (FRAME_SIZE, FRAME_SIZE, 3), np.uint8),
+            OBS_FRAME: spaces.Box(0, 255, (FRAME_SIZE, FRAME_SIZE, 3), np.uint8),
             "goal": _TEXT,
             "instructions": spaces.Sequence(_TEXT),
             "pose": spaces.Box(-np.inf, np.inf, (4,), np.float32),
-            "semantic_map": spaces.Box(0.0, 1.0, (channels, map_resolution, map_resolution), np.float32),
+            OBS_MAP: spaces.Box(0.0, 1.0, (channels, map_resolution, map_resolution), np.float32),
         }
         self.observation_space = spaces.Dict({k: spaces_by_key[k] for k in self.observation_keys})
         self.action_space = spaces.Dict(
