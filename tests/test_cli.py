@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import Terminal
 from training_utils import REPO, TINY_MODEL, synthetic_root
 
 from liam_hf.commands.cli import COMMANDS, build_parser, config_from_args, main
@@ -120,7 +121,7 @@ def synth(tmp_path_factory):
     return synthetic_root(tmp_path_factory)
 
 
-def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
+def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys, monkeypatch):
     """`liam train` -> evaluate (results.json, table, PNG) -> predict (JSON per task id) -> push --dry-run."""
     cfg_file = tmp_path / "tiny.json"
     cfg_file.write_text(
@@ -165,12 +166,15 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys):
         assert set(results[split]["baselines"]) == {"previous_action", "last_3_actions", "last_5_actions"}
         assert (ev / f"confusion_{split}.png").exists()
     shown = capsys.readouterr()
-    assert "| LIAM |" in shown.out and "teacher-forced: 100%" in shown.err  # progress_bar is on by default
+    # progress_bar is on by default, and draws only on a terminal: captured stderr holds no bar
+    assert "| LIAM |" in shown.out and "teacher-forced" not in shown.err
     pred = tmp_path / "pred.json"
-    for flags in ([], ["--no-progress_bar"]):
+    for flags in ([], ["--no-progress_bar"]):  # on a terminal: the bar by default, none when turned off
+        monkeypatch.setattr(sys, "stderr", Terminal())
         argv = ["predict", "--model_path", str(out), "--data_source", str(synth), "--split", "valid_seen"]
         assert main([*argv, "--max_steps", "5", "--output", str(pred), *flags]) == 0
-        assert ("predict valid_seen: 100%" in capsys.readouterr().err) == (not flags), flags
+        assert ("predict valid_seen: 100%" in sys.stderr.getvalue()) == (not flags), flags
+    monkeypatch.undo()
     actions = json.loads(pred.read_text())
     assert len(actions) == 4 and all(1 <= len(a) <= 5 for a in actions.values())
     push_dir = tmp_path / "push"
