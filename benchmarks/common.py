@@ -101,3 +101,12 @@ def alfred_train_lengths(root: Path | None = None) -> np.ndarray:
 def sample_lengths(lengths: np.ndarray, count: int, seed: int = 0) -> list[int]:
     """`count` episode lengths drawn from the real distribution (fixed seed)."""
     return [int(x) for x in np.random.default_rng(seed).choice(lengths, size=count)]
+
+
+def report(result: dict[str, object], json_path: str | None) -> None:
+    """Print a benchmark's figures as JSON, and write them to `json_path` when given."""
+    text = json.dumps(result, indent=2)
+    print(text)
+    if json_path:
+        with open(json_path, "w", encoding="utf-8") as f:
+            f.write(text + "\n")

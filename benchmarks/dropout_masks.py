@@ -10,7 +10,6 @@ They are interleaved in one run, on the paper-size step of `train_step` and on t
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -18,7 +17,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from benchmarks.common import alfred_train_lengths, cpu_description, interleaved, sample_lengths
+from benchmarks.common import alfred_train_lengths, cpu_description, interleaved, report, sample_lengths
 from benchmarks.train_step import episode_batch, full_size_model, step_fn
 
 
@@ -79,12 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args(argv)
-    result = measure(args.repeats)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+    report(measure(args.repeats), args.json)
     return 0
 
 

@@ -12,13 +12,12 @@ over one whole epoch.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from benchmarks.common import alfred_train_lengths, cpu_description, interleaved
+from benchmarks.common import alfred_train_lengths, cpu_description, interleaved, report
 from benchmarks.dropout_masks import demo_model
 from benchmarks.train_step import episode_batch, step_fn
 
@@ -78,12 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args(argv)
-    result = measure(args.steps, args.repeats)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+    report(measure(args.steps, args.repeats), args.json)
     return 0
 
 
