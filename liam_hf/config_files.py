@@ -33,9 +33,6 @@ def config_field(text: str, **kw: Any) -> Any:
     return field(metadata={"help": text}, **kw)
 
 
-# --- type checking -------------------------------------------------------------------------------------
-
-
 def tqdm_disable(progress_bar: bool) -> bool | None:
     """Tqdm's ``disable`` for a ``progress_bar`` option.
 
@@ -43,6 +40,9 @@ def tqdm_disable(progress_bar: bool) -> bool | None:
     no bar frames.
     """
     return None if progress_bar else True
+
+
+# --- type checking -------------------------------------------------------------------------------------
 
 
 def _type_name(tp: Any) -> str:

@@ -113,10 +113,10 @@ PREDICT_RANGES = {
 
 #: The rollout policies that run the model (liam_evade: with obstruction evasion).
 MODEL_POLICIES = ("liam", "liam_evade")
-#: Policies `liam rollout` runs: the model and the baselines, through the same loop.
-ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram", "liam_evade")
 #: What `liam rollout` runs unless told otherwise (liam_evade, LIAM with obstruction evasion, on request).
 DEFAULT_ROLLOUT_POLICIES = ("liam", "expert", "random", "ngram")
+#: Policies `liam rollout` runs: the model and the baselines, through the same loop.
+ROLLOUT_POLICIES = (*DEFAULT_ROLLOUT_POLICIES, "liam_evade")
 
 
 @dataclass
