@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 
 import pytest
@@ -134,5 +135,59 @@ def test_the_trainer_runs_the_resolved_precision(monkeypatch, tmp_path) -> None:
             precision._resolve_once.cache_clear()
             cfg = TrainConfig(output_dir=str(tmp_path), log_with="none")
             assert make_accelerator(cfg).mixed_precision == expected
+    finally:
+        precision._resolve_once.cache_clear()
+
+
+#: /proc/cpuinfo flags of the AMD EPYC (family 26) that measured CPU_BF16_MIN_WIDTH: AVX512_BF16, no AMX.
+EPYC_BF16 = XEON_NO_BF16 + ["avx512_bf16", "avx512_vnni"]
+
+
+@pytest.mark.parametrize(("width", "expected"), [(64, "no"), (128, "no"), (255, "no"), (256, "bf16"),
+                                                 (768, "bf16"), (None, "bf16")])  # fmt: skip
+def test_auto_on_a_native_bf16_cpu_runs_small_models_in_fp32(width: int | None, expected: str) -> None:
+    choice, why = decide_precision("auto", "cpu", width=width, flags=EPYC_BF16)
+    assert choice == expected
+    if expected == "no":
+        assert f"widest layer is {width} (< {precision.CPU_BF16_MIN_WIDTH})" in why
+
+
+def test_the_width_rule_is_for_cpus_with_native_bf16_only() -> None:
+    assert decide_precision("auto", "cpu", width=768, flags=XEON_NO_BF16)[0] == "no"
+    assert decide_precision("auto", "cuda", width=64, cuda_bf16=True)[0] == "bf16"
+    assert decide_precision("bf16", "cpu", width=64, flags=EPYC_BF16)[0] == "bf16"
+
+
+def test_model_width_is_the_widest_of_the_fusion_model_and_the_clip_towers() -> None:
+    from liam_hf.modeling.configuration_liam import LiamConfig
+
+    from liam_hf.commands.demo import DEMO_MODEL
+
+    assert precision.model_width(DEMO_MODEL) == 128
+    assert precision.model_width(LiamConfig()) == 768  # ViT-B-32: hidden 768, towers 768 / 512
+    small_clip = DEMO_MODEL["clip_model_config"]  # vision width 128, text width 64
+    assert precision.model_width(LiamConfig(hidden_size=128, clip_model_config=small_clip)) == 128
+    assert precision.model_width({"hidden_size": 64, "clip_model_config": small_clip}) == 128
+
+
+def test_the_trainer_decides_for_the_model_it_will_build(monkeypatch, tmp_path) -> None:
+    from liam_hf.commands.demo import DEMO_MODEL
+    from liam_hf.training.config import TrainConfig
+    from liam_hf.training.trainer import make_accelerator, planned_model_width
+
+    monkeypatch.setattr(precision, "cpu_flags", lambda: frozenset(EPYC_BF16))
+    precision._resolve_once.cache_clear()
+    try:
+        demo = TrainConfig(output_dir=str(tmp_path), log_with="none", model=dict(DEMO_MODEL))
+        paper = TrainConfig(output_dir=str(tmp_path), log_with="none")
+        assert (planned_model_width(demo), planned_model_width(paper)) == (128, 768)
+        assert make_accelerator(demo).mixed_precision == "no"
+        assert make_accelerator(paper).mixed_precision == "bf16"
+        folder = tmp_path / "init"
+        folder.mkdir()
+        saved = {"model_type": "liam", "hidden_size": 128}
+        saved["clip_model_config"] = DEMO_MODEL["clip_model_config"]
+        (folder / "config.json").write_text(json.dumps(saved))
+        assert planned_model_width(TrainConfig(output_dir=str(tmp_path), init_from=str(folder))) == 128
     finally:
         precision._resolve_once.cache_clear()

@@ -276,13 +276,14 @@ def cpu_model() -> str:
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run the demo; returns the results dict (also written to <out>/results/results.json)."""
-    from liam_hf.precision import decide_precision, default_device_type
+    from liam_hf.precision import decide_precision, default_device_type, model_width
 
     t0, cpu0, load0 = time.perf_counter(), _cpu_seconds(), round(os.getloadavg()[0], 2)
     out = Path(cfg.out)
     data = out / "data"
     timings: dict[str, float] = {}
-    precision, why = decide_precision(cfg.mixed_precision, default_device_type())
+    width = model_width(DEMO_MODEL)
+    precision, why = decide_precision(cfg.mixed_precision, default_device_type(), width=width)
     print(
         f"[demo] mixed precision {cfg.mixed_precision} -> {'fp32' if precision == 'no' else precision} "
         f"({why})"

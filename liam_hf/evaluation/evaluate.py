@@ -30,7 +30,7 @@ from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_co
 from liam_hf.evaluation.predictions import episode_records, predictions_path, write_predictions
 from liam_hf.evaluation.report import results_table, write_results
 from liam_hf.loading import CheckpointError, load_model
-from liam_hf.precision import autocast
+from liam_hf.precision import autocast, model_width
 from liam_hf.processing.processing_liam import IGNORE_INDEX, NUM_REAL_ACTIONS, action_id
 
 logger = logging.getLogger(__name__)
@@ -74,7 +74,7 @@ def teacher_forced_predictions(
         labels = batch.pop("labels")
         batch.pop("object_labels", None)
         batch = {k: v.to(device) for k, v in batch.items()}
-        with autocast(mixed_precision):
+        with autocast(mixed_precision, width=model_width(model.config)):
             outputs = model(**batch)
         logits = outputs.action_logits
         pred = logits[..., :NUM_REAL_ACTIONS].float().argmax(-1).cpu()
@@ -165,7 +165,7 @@ def matching_accuracies(
         for batch_units in _batches([pairs[i] for i in _shuffled(len(pairs), seed)], pairs_per_batch):
             batch = collate([(rows[int(i)], int(t)) for i, t in batch_units])
             batch = {k: v.to(device) for k, v in batch.items()}
-            with autocast(mixed_precision):
+            with autocast(mixed_precision, width=model_width(model.config)):
                 out = model(**batch)
             correct += float(out.i2a_accuracy) * len(batch_units)
             total += len(batch_units)
@@ -181,7 +181,7 @@ def matching_accuracies(
         for batch_rows in _batches(_shuffled(len(rows), seed), episodes_per_batch):
             batch = collate_ep([rows[int(i)] for i in batch_rows])
             batch = {k: v.to(device) for k, v in batch.items()}
-            with autocast(mixed_precision):
+            with autocast(mixed_precision, width=model_width(model.config)):
                 out = model(**batch)
             correct += float(out.t2i_accuracy) * len(batch_rows)
             total += len(batch_rows)

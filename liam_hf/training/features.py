@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from liam_hf.precision import resolve_precision
+from liam_hf.precision import model_width, resolve_precision
 
 logger = logging.getLogger(__name__)
 
@@ -134,7 +134,8 @@ def feature_lookup(
     if not build:
         logger.info("no matching feature cache for %s: computing CLIP features on the fly", path)
         return None
-    dtype = torch.bfloat16 if resolve_precision(cfg.mixed_precision) == "bf16" else None
+    precision = resolve_precision(cfg.mixed_precision, width=model_width(model.config))
+    dtype = torch.bfloat16 if precision == "bf16" else None
     with accelerator.main_process_first():
         if accelerator.is_main_process:
             model.to(accelerator.device)

@@ -44,7 +44,7 @@ from liam_hf.data.rows import frame_counts, load_rows
 from liam_hf.hub import make_model_card
 from liam_hf.loading import TRAINING_CONFIG_FILE, CheckpointError, model_kind, read_model_folder
 from liam_hf.modeling.modeling_liam import weighted_loss
-from liam_hf.precision import resolve_precision
+from liam_hf.precision import model_width, resolve_precision
 from liam_hf.processing.processing_liam import STOP_ACTION
 from liam_hf.training.checkpoint import (
     TrainingState,
@@ -317,6 +317,21 @@ def combine_losses(
 # --- the loop -----------------------------------------------------------------------------------------------
 
 
+def planned_model_width(cfg: TrainConfig) -> int:
+    """`model_width` of the model the stage builds, read before it exists (the accelerator comes first)."""
+    import inspect
+
+    from liam_hf.modeling.configuration_liam import LiamConfig, lookup_open_clip_config
+
+    if cfg.init_from:
+        return model_width(read_model_folder(cfg.init_from))
+    values = dict(cfg.model)
+    values.setdefault("hidden_size", inspect.signature(LiamConfig.__init__).parameters["hidden_size"].default)
+    if values.get("clip_model_config") is None:
+        values["clip_model_config"] = lookup_open_clip_config(values.get("clip_model_name", "ViT-B-32"))
+    return model_width(values)
+
+
 def make_accelerator(cfg: TrainConfig) -> Any:
     """Accelerator for this machine.
 
@@ -336,7 +351,9 @@ def make_accelerator(cfg: TrainConfig) -> Any:
     # given, ...): DDP must not wait for their gradients
     ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
     return Accelerator(
-        mixed_precision=resolve_precision(cfg.mixed_precision, "cpu" if on_cpu else "cuda"),
+        mixed_precision=resolve_precision(
+            cfg.mixed_precision, "cpu" if on_cpu else "cuda", width=planned_model_width(cfg)
+        ),
         cpu=on_cpu,
         project_config=project,
         log_with=None if cfg.log_with == "none" else cfg.log_with,
