@@ -1,9 +1,11 @@
 """bf16 autocast against fp32 by model width: where `CPU_BF16_MIN_WIDTH` comes from.
 
-One training step (forward, loss, backward, AdamW; cached CLIP features, no map) of the ViT-B-32-config LIAM
-at several hidden sizes, 16 episodes of 46 steps, and of the demo's model (hidden 128, towers 128 / 64) on 8
-episodes of 37 steps, each timed in fp32 and under bf16 autocast, interleaved. A ratio above 1 means bf16
-is faster. Meaningful on a CPU with native bf16 (AMX or AVX512_BF16); elsewhere bf16 is emulated.
+Training steps (forward, loss, backward, AdamW; cached CLIP features, no map) of the ViT-B-32-config LIAM
+at several hidden sizes (16 episodes) and of the demo's model (hidden 128, towers 128 / 64; 8 episodes),
+each timed in fp32 and under bf16 autocast, interleaved, two ways: `fixed`, the same batch of 46-step
+episodes every step; `varying`, a round of batches that each have another episode length, as
+`group_by_length` batches do in training (oneDNN builds and caches a bf16 kernel per shape; fp32 needs
+none). A ratio above 1 means bf16 is faster. Meaningful on a CPU with native bf16 (AMX or AVX512_BF16).
 
     python -m benchmarks.precision_width [--repeats 5] [--json FILE]
 """
@@ -19,6 +21,9 @@ from benchmarks.common import benchmark_main, cpu_description, interleaved
 from benchmarks.train_step import episode_batch, full_size_model
 
 HIDDEN_SIZES = (128, 256, 512, 768)
+
+#: Episode lengths of the `varying` round: one batch per length (demo model; every third for the others).
+VARYING_LENGTHS = tuple(range(10, 100, 2))
 
 
 def autocast_step(model: Any, batch: dict[str, torch.Tensor], bf16: bool) -> Callable[[], None]:
@@ -36,13 +41,27 @@ def autocast_step(model: Any, batch: dict[str, torch.Tensor], bf16: bool) -> Cal
     return step
 
 
-def fp32_over_bf16(model: Any, lengths: list[int], repeats: int) -> dict[str, float]:
-    """Median step seconds in fp32 and bf16, and their ratio (> 1: bf16 is faster)."""
-    batch = episode_batch(model, lengths)
-    times = interleaved(
-        {"fp32": autocast_step(model, batch, False), "bf16": autocast_step(model, batch, True)}, repeats
-    )
+def fp32_over_bf16(model: Any, episodes: int, lengths: list[int], repeats: int) -> dict[str, float]:
+    """Median seconds of a round (one step per length) in fp32 and bf16, and their ratio (> 1: bf16 wins)."""
+    batches = [episode_batch(model, [n] * episodes) for n in lengths]
+
+    def round_of(bf16: bool) -> Callable[[], None]:
+        steps = [autocast_step(model, b, bf16) for b in batches]
+        return lambda: [step() for step in steps]
+
+    times = interleaved({"fp32": round_of(False), "bf16": round_of(True)}, repeats)
     return {"fp32_s": times["fp32"], "bf16_s": times["bf16"], "fp32_over_bf16": times["fp32"] / times["bf16"]}
+
+
+def both_ways(model: Any, episodes: int, lengths: tuple[int, ...], repeats: int) -> dict[str, Any]:
+    """`model_width`, and fp32_over_bf16 on the same batch every step and on a round of lengths."""
+    from liam_hf.precision import model_width
+
+    return {
+        "model_width": model_width(model.config),
+        "fixed": fp32_over_bf16(model, episodes, [46] * 8, repeats),
+        "varying": fp32_over_bf16(model, episodes, list(lengths), repeats),
+    }
 
 
 def measure(repeats: int) -> dict[str, Any]:
@@ -51,18 +70,16 @@ def measure(repeats: int) -> dict[str, Any]:
     from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 
     from liam_hf.commands.demo import DEMO_MODEL
-    from liam_hf.precision import CPU_BF16_MIN_WIDTH, model_width
+    from liam_hf.precision import CPU_BF16_MIN_WIDTH
 
     out: dict[str, Any] = {"cpu": cpu_description(), "min_width": CPU_BF16_MIN_WIDTH, "steps": {}}
+    torch.manual_seed(0)
+    demo = LiamForActionPrediction(LiamConfig(**DEMO_MODEL, use_map=False, freeze_clip=True))  # as the demo
+    out["steps"]["demo model"] = both_ways(demo, 8, VARYING_LENGTHS, repeats)
     for hidden in HIDDEN_SIZES:
         model = full_size_model(use_map=False, hidden_size=hidden, intermediate_size=max(hidden, 256))
         name = f"ViT-B-32 config, hidden {hidden}"
-        timing = fp32_over_bf16(model, [46] * 16, repeats)
-        out["steps"][name] = {"model_width": model_width(model.config), **timing}
-    torch.manual_seed(0)
-    demo = LiamForActionPrediction(LiamConfig(**DEMO_MODEL, freeze_clip=True))
-    timing = fp32_over_bf16(demo, [37] * 8, repeats)
-    out["steps"]["demo model"] = {"model_width": model_width(demo.config), **timing}
+        out["steps"][name] = both_ways(model, 16, VARYING_LENGTHS[::3], repeats)
     return out
 
 

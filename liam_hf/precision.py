@@ -4,8 +4,8 @@ bf16 autocast pays only where the hardware computes in bf16 natively: a CUDA GPU
 CPU with AMX (amx_bf16) or AVX512_BF16. On any other CPU bf16 matmuls are emulated and about 4x slower
 than fp32 (measured: 33 vs 122 GFLOP/s on an AVX-512 Xeon without either extension), so `auto` picks fp32
 there. Even on a native-bf16 CPU a small model's matmuls are too small to gain from bf16 and pay for the
-casts (measured: `liam demo`, widest layer 128, took 186 s in bf16 and 138 s in fp32 on an AMD EPYC with
-AVX512_BF16), so on a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The hardware is
+per-shape kernels (measured: `liam demo`, widest layer 128, took 186 s in bf16 and 138 s in fp32 on an AMD
+EPYC with AVX512_BF16), so on a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The hardware is
 checked once per process and the choice is logged.
 """
 
@@ -27,8 +27,9 @@ PRECISIONS = ("auto", "no", "bf16", "fp16")
 NATIVE_BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 
 #: The narrowest model (widest layer, `model_width`) that `auto` runs in bf16 on a CPU. Measured on an AMD
-#: EPYC with AVX512_BF16: the demo's model (128) trains 1.9x slower in bf16 than in fp32, while the full-size
-#: step with hidden 256 or more runs 1.9x to 2.7x faster (docs/precision.md has the commands).
+#: EPYC with AVX512_BF16 (`python -m benchmarks.precision_width`, batches of varying episode length as in
+#: training): the demo's model (128 wide) steps 0.79x as fast in bf16 as in fp32, ViT-B-32-config models
+#: (768) 1.26x to 2.47x faster.
 CPU_BF16_MIN_WIDTH = 256
 
 
