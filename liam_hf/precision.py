@@ -5,8 +5,8 @@ CPU with AMX (amx_bf16) or AVX512_BF16. On any other CPU bf16 matmuls are emulat
 than fp32 (measured: 33 vs 122 GFLOP/s on an AVX-512 Xeon without either extension), so `auto` picks fp32
 there. Even on a native-bf16 CPU a small model's matmuls are too small to gain from bf16 and pay for the
 per-shape kernels (measured: `liam demo`, widest layer 128, took 186 s in bf16 and 138 s in fp32 on an AMD
-EPYC with AVX512_BF16), so on a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The hardware is
-checked once per process and the choice is logged.
+EPYC with AVX512_BF16), so on a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The
+hardware is checked once per process and the choice is logged.
 """
 
 from __future__ import annotations
