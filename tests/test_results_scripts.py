@@ -83,3 +83,25 @@ def test_readme_demo_section_is_what_the_committed_demo_run_renders() -> None:
     assert body == demo_readme.render_section(), (
         "README's demo section differs from `python scripts/demo_readme.py`: regenerate it from results/demo/"
     )
+
+
+def test_demo_seeds_table_has_a_row_per_seed_then_the_mean_and_the_smallest_margin() -> None:
+    import demo_seeds
+
+    def result(acc: float, margin: float) -> dict:
+        margins = {"accuracy": margin, "macro_f1": 2 * margin}
+        split = {"accuracy": acc, "macro_f1": acc - 20, "margin": margins}
+        return {"valid_seen": split, "valid_unseen": split}
+
+    table = demo_seeds.spread_markdown({0: result(77.0, 1.5), 1: result(75.0, -0.5)}).splitlines()
+    assert table[2] == "| 0 | 77.00 (+1.50) | 57.00 (+3.00) | 77.00 (+1.50) | 57.00 (+3.00) |"
+    assert table[4] == "| mean | 76.00 (+0.50) | 56.00 (+1.00) | 76.00 (+0.50) | 56.00 (+1.00) |"
+    assert table[5] == "| smallest margin | (-0.50) | (-1.00) | (-0.50) | (-1.00) |"
+
+
+def test_demo_seeds_needs_a_finished_demo(tmp_path) -> None:
+    import demo_seeds
+    import pytest
+
+    with pytest.raises(SystemExit, match="no pretrain_triple/ model"):
+        demo_seeds.main(["--demo_out", str(tmp_path), "--seeds", "0"])

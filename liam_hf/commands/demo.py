@@ -195,7 +195,7 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
     return tri, matching
 
 
-def _train_end_to_end(cfg: DemoConfig, out: Path, data: Path, tri: Any) -> Any:
+def train_end_to_end(cfg: DemoConfig, out: Path, data: Path, tri: Any) -> Any:
     """End-to-end training from the triple stage (CLIP frozen); returns the model folder."""
     from liam_hf.training.trainer import train
 
@@ -303,7 +303,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     lap("synthetic data", t)
     tri, matching = _pretrain(cfg, out, data, lap)
     t = time.perf_counter()
-    e2e = _train_end_to_end(cfg, out, data, tri)
+    e2e = train_end_to_end(cfg, out, data, tri)
     lap("end-to-end training", t)
 
     t = time.perf_counter()
