@@ -24,6 +24,8 @@ from liam_hf.commands.demo import SPLITS
 REPO = Path(__file__).resolve().parent.parent
 DEMO_RESULTS = REPO / "results" / "demo"
 RUN_FILES = ("results.md", "results.json", "demo_summary.json")
+#: Written by scripts/demo_seeds.py into the same folder when it ran on the demo.
+SEED_FILES = ("seeds.md", "seeds.json")
 SECTION_START = "### The demo's numbers\n\n"
 SECTION_END = "The demo lets each step see all previous actions"
 #: Issue 12's goals for the demo: wall time, and the lead over every baseline in points.
@@ -93,6 +95,21 @@ def _time(summary: dict[str, Any]) -> str:
     )
 
 
+def _seeds(demo_results: Path) -> list[str]:
+    """The seed-spread paragraph and table, when scripts/demo_seeds.py ran on this demo."""
+    if not (demo_results / "seeds.json").is_file():
+        return []
+    per_seed = json.loads((demo_results / "seeds.json").read_text())
+    lead = [all(r[s]["margin"]["accuracy"] > 0 for s in SPLITS) for r in per_seed.values()]
+    text = (
+        f"The end-to-end stage retrained from this run's triple checkpoint with training seeds "
+        f"{', '.join(per_seed)} (`python scripts/demo_seeds.py --demo_out demo_out --seeds "
+        f"{' '.join(per_seed)}`; accuracy / macro-F1, the margin over the best baseline in brackets). "
+        f"{sum(lead)} of the {len(lead)} seeds lead the best baseline's accuracy on both splits:"
+    )
+    return [_fill(text), (demo_results / "seeds.md").read_text().strip()]
+
+
 def render_section(demo_results: Path = DEMO_RESULTS) -> str:
     """The body of README's demo section, from the run's files in `demo_results`."""
     markdown = (demo_results / "results.md").read_text()
@@ -113,6 +130,7 @@ def render_section(demo_results: Path = DEMO_RESULTS) -> str:
         _fill(setup),
         _table(markdown, "| predictor"),
         _fill(_margins(summary) + " " + _ablations(results)),
+        *_seeds(demo_results),
         _table(markdown, "Matching accuracy"),
         _table(markdown, "| model | I2A"),
         "Closed loop, the demo's closing `liam rollout` on valid_unseen:",
@@ -146,6 +164,11 @@ def main(argv: list[str] | None = None) -> int:
         DEMO_RESULTS.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:
             shutil.copyfile(source / name, DEMO_RESULTS / name)
+        for name in SEED_FILES:  # a seed table of an earlier run must not stay beside this one's
+            if (source / name).is_file():
+                shutil.copyfile(source / name, DEMO_RESULTS / name)
+            else:
+                (DEMO_RESULTS / name).unlink(missing_ok=True)
     write_readme(Path(args.readme), render_section())
     return 0
 

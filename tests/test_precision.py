@@ -191,3 +191,29 @@ def test_the_trainer_decides_for_the_model_it_will_build(monkeypatch, tmp_path) 
         assert planned_model_width(TrainConfig(output_dir=str(tmp_path), init_from=str(folder))) == 128
     finally:
         precision._resolve_once.cache_clear()
+
+
+def test_the_demo_runs_its_matching_accuracies_in_its_own_precision(monkeypatch, tmp_path) -> None:
+    """`liam demo --mixed_precision no` measured zero-shot / pre-trained matching under `auto` before."""
+    import types
+
+    from liam_hf.modeling.modeling_liam import LiamForContrastivePretraining
+
+    import liam_hf.data.rows as rows
+    import liam_hf.evaluation.evaluate as evaluate
+    import liam_hf.training.trainer as trainer
+    from liam_hf.commands import demo
+    from liam_hf.commands.configs import DemoConfig
+
+    asked = []
+    fake_model = types.SimpleNamespace(config=types.SimpleNamespace(pretraining_stage=None))
+    monkeypatch.setattr(rows, "load_rows", lambda *a, **k: [])
+    monkeypatch.setattr(trainer, "build_model", lambda cfg: (fake_model, None))
+    monkeypatch.setattr(trainer, "train", lambda cfg: tmp_path / cfg.stage)
+    monkeypatch.setattr(LiamForContrastivePretraining, "from_pretrained", lambda path: fake_model)
+    monkeypatch.setattr(
+        evaluate, "matching_accuracies", lambda *a, mixed_precision="auto": asked.append(mixed_precision) or {}
+    )
+    cfg = DemoConfig(out=str(tmp_path), mixed_precision="no")
+    demo._pretrain(cfg, tmp_path, tmp_path / "data", lambda name, start: None)
+    assert asked == ["no", "no", "no"]

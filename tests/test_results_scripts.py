@@ -105,3 +105,20 @@ def test_demo_seeds_needs_a_finished_demo(tmp_path) -> None:
 
     with pytest.raises(SystemExit, match="no pretrain_triple/ model"):
         demo_seeds.main(["--demo_out", str(tmp_path), "--seeds", "0"])
+
+
+def test_demo_readme_renders_the_seed_table_only_where_demo_seeds_ran(tmp_path) -> None:
+    import demo_readme
+
+    assert demo_readme._seeds(tmp_path) == []
+    split = {"accuracy": 77.0, "macro_f1": 60.0, "margin": {"accuracy": 0.5, "macro_f1": 9.0}}
+    behind = dict(split, margin={"accuracy": -0.2, "macro_f1": 5.0})
+    seeds = {
+        "0": {"valid_seen": split, "valid_unseen": split},
+        "1": {"valid_seen": split, "valid_unseen": behind},
+    }
+    (tmp_path / "seeds.json").write_text(json.dumps(seeds))
+    (tmp_path / "seeds.md").write_text("| seed | table |\n")
+    text, table = demo_readme._seeds(tmp_path)
+    assert "--seeds 0 1`" in text and "1 of the 2 seeds lead" in text.replace("\n", " ")
+    assert table == "| seed | table |"

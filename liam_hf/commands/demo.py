@@ -169,12 +169,13 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
     image_action = dict(PRETRAIN_SETTINGS["image-action"], max_steps=cfg.image_action_steps)
     ia_cfg = _stage_config(cfg, "image-action", out / "pretrain_image_action", data, **image_action)
     valid = load_rows(str(data), "valid_seen", annotations="first")
+    precision = {"mixed_precision": cfg.mixed_precision}
 
     t = time.perf_counter()
     torch.manual_seed(cfg.seed)
     zero_model, processor = build_model(ia_cfg)
     zero_model.config.pretraining_stage = "triple"
-    matching = {"zero-shot": matching_accuracies(zero_model, processor, valid)}
+    matching = {"zero-shot": matching_accuracies(zero_model, processor, valid, **precision)}
     del zero_model
     lap("zero-shot matching", t)
 
@@ -190,7 +191,7 @@ def _pretrain(cfg: DemoConfig, out: Path, data: Path, lap: Lap) -> tuple[Any, di
         model = LiamForContrastivePretraining.from_pretrained(path)
         if name == "image-action":
             model.config.pretraining_stage = "image-action"
-        matching[name] = matching_accuracies(model, processor, valid)
+        matching[name] = matching_accuracies(model, processor, valid, **precision)
     lap("matching accuracies", t)
     return tri, matching
 
