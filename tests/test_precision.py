@@ -211,9 +211,11 @@ def test_the_demo_runs_its_matching_accuracies_in_its_own_precision(monkeypatch,
     monkeypatch.setattr(trainer, "build_model", lambda cfg: (fake_model, None))
     monkeypatch.setattr(trainer, "train", lambda cfg: tmp_path / cfg.stage)
     monkeypatch.setattr(LiamForContrastivePretraining, "from_pretrained", lambda path: fake_model)
-    monkeypatch.setattr(
-        evaluate, "matching_accuracies", lambda *a, mixed_precision="auto": asked.append(mixed_precision) or {}
-    )
+    def matching(*args: object, mixed_precision: str = "auto") -> dict:
+        asked.append(mixed_precision)
+        return {}
+
+    monkeypatch.setattr(evaluate, "matching_accuracies", matching)
     cfg = DemoConfig(out=str(tmp_path), mixed_precision="no")
     demo._pretrain(cfg, tmp_path, tmp_path / "data", lambda name, start: None)
     assert asked == ["no", "no", "no"]
