@@ -377,3 +377,30 @@ def test_a_training_start_checks_an_existing_cache_once(tmp_path_factory, tmp_pa
     monkeypatch.setattr(FeatureLookup, "uncovered", lambda self, rows: checks.append(1) or check(self, rows))
     train(cfg)
     assert len(checks) == 1
+
+
+def test_frames_of_consecutive_trials_reach_the_tower_in_full_batches(processor, tmp_path: Path) -> None:
+    """Per-trial batches left most of them part-empty; each row still gets its own frames' features."""
+    from liam_hf.data.frames import pixel_values
+
+    class CountingEncoder(FakeEncoder):
+        def get_image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+            self.batches.append(len(pixel_values))
+            return super().get_image_features(pixel_values)
+
+    root = tmp_path / "raw"
+    write_layouts(root)
+    lengths = {"trial_T2019_100": 5, "trial_T2019_101": 3, "trial_T2019_102": 6}
+    for trial, n in lengths.items():
+        write_trial(root, trial=trial, frames=True, num_anns=2, lows=(DEFAULT_LOWS * 3)[: n - 1])
+    many = load_alfred(root, "valid_seen", cache_dir=str(root / "hf"))
+    enc = CountingEncoder()
+    enc.batches = []
+    out = build_feature_cache(many, enc, processor, tmp_path / "cache", granularity="word", batch_size=4)
+    assert enc.batches == [4, 4, 4, 2]  # 14 frames; one batch per trial gave [4, 1, 3, 4, 2]
+    lookup = FeatureLookup(load_feature_cache(out, enc.clip_fingerprint(), granularity="word"))
+    reference = CountingEncoder()
+    reference.batches = []
+    for row in many:
+        own = reference.get_image_features(pixel_values(processor, list(row["frames"])))
+        np.testing.assert_allclose(lookup(row)["image_embeds"], own.numpy(), rtol=1e-6, atol=1e-6)

@@ -178,7 +178,7 @@ class _Encoder:
         return np.concatenate(outs, 0)
 
     def images(self, pixels: Any) -> np.ndarray | None:
-        """(T, D) features of a trial's preprocessed frames (T, 3, S, S), in batches; None without frames."""
+        """(T, D) features of preprocessed frames (T, 3, S, S), in batches; None without frames."""
         if pixels is None or len(pixels) == 0:
             return None
         outs = [
@@ -242,18 +242,70 @@ def _with_frames(
                     job.cancel()
 
 
+@dataclass
+class _Waiting:
+    """A row waiting for its trial's frames to pass the image tower: the features so far, how many to go."""
+
+    row: Mapping[str, Any]
+    frames: _TrialFrames | None  # the trial's frames on its first row, None on the rows that share them
+    chunks: list[np.ndarray]
+    missing: int
+
+
+def _encoded_rows(
+    rows: Iterable[Mapping[str, Any]], enc: _Encoder
+) -> Iterator[tuple[Mapping[str, Any], _TrialFrames | None, np.ndarray | None]]:
+    """(row, its trial's frames on the trial's first row, their features) in order.
+
+    The frames of consecutive trials go to the image tower together in full batches of `enc.batch_size`
+    (only the very last batch may be shorter): per-trial batches left most batches part-empty, and the
+    tower's matmuls run far below their speed on a few rows.
+    """
+    import torch
+
+    waiting: deque[_Waiting] = deque()
+    queued: list[Any] = []  # pixel tensors not encoded yet, oldest first
+
+    def encode(n: int) -> None:
+        pixels = torch.cat(queued) if len(queued) > 1 else queued[0]
+        queued[:] = [pixels[n:]] if n < len(pixels) else []
+        features, used = enc.images(pixels[:n]), 0
+        for entry in waiting:
+            take = min(entry.missing, n - used)
+            if take:
+                entry.chunks.append(features[used : used + take])
+                entry.missing, used = entry.missing - take, used + take
+
+    def done() -> Iterator[tuple[Mapping[str, Any], _TrialFrames | None, np.ndarray | None]]:
+        while waiting and waiting[0].missing == 0:
+            entry = waiting.popleft()
+            yield entry.row, entry.frames, np.concatenate(entry.chunks, 0) if entry.chunks else None
+
+    for row, frames in _with_frames(rows, enc.processor):
+        count = 0 if frames is None or frames.pixels is None else len(frames.pixels)
+        waiting.append(_Waiting(row, frames, [], count))
+        if count:
+            queued.append(frames.pixels)
+        while sum(len(p) for p in queued) >= enc.batch_size:
+            encode(enc.batch_size)
+        yield from done()
+    if queued:
+        encode(sum(len(p) for p in queued))
+    yield from done()
+
+
 def _cache_rows(
     rows: Iterable[Mapping[str, Any]], enc: _Encoder, dim_box: list[int], counts: dict[str, int]
 ) -> Iterator[dict[str, Any]]:
     last_images, last_hashes = None, None
     total = len(rows) if hasattr(rows, "__len__") else None
-    for row, frames in tqdm(
-        _with_frames(rows, enc.processor), total=total, desc="feature cache", unit="row", disable=None
+    for row, frames, images in tqdm(
+        _encoded_rows(rows, enc), total=total, desc="feature cache", unit="row", disable=None
     ):  # None: off without a tty
         text = enc.text(row)
         dim_box[0] = text.shape[1]
-        if frames is not None:  # the first row of a trial: encode its frames once
-            last_images, last_hashes = enc.images(frames.pixels), frames.hashes
+        if frames is not None:  # the first row of a trial: its frames, encoded once
+            last_images, last_hashes = images, frames.hashes
         images = last_images if last_images is not None else np.zeros((0, text.shape[1]), np.float32)
         counts["rows"] += 1
         counts["frames"] += len(images)
