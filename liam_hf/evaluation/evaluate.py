@@ -57,6 +57,7 @@ def teacher_forced_predictions(
     serving cached text features (`text_features_for`), else the text tower runs.
     """
     model.eval()
+    width = model_width(model.config)  # what `auto` decides for
     device = next(model.parameters()).device
     collate = EpisodeCollator(
         processor,
@@ -74,7 +75,7 @@ def teacher_forced_predictions(
         labels = batch.pop("labels")
         batch.pop("object_labels", None)
         batch = {k: v.to(device) for k, v in batch.items()}
-        with autocast(mixed_precision, width=model_width(model.config)):
+        with autocast(mixed_precision, width=width):
             outputs = model(**batch)
         logits = outputs.action_logits
         pred = logits[..., :NUM_REAL_ACTIONS].float().argmax(-1).cpu()
@@ -151,6 +152,7 @@ def matching_accuracies(
     Fractions in [0, 1].
     """
     model.eval()
+    width = model_width(model.config)  # what `auto` decides for
     device = next(model.parameters()).device
     result: dict[str, float] = {}
     stage = model.config.pretraining_stage
@@ -165,7 +167,7 @@ def matching_accuracies(
         for batch_units in _batches([pairs[i] for i in _shuffled(len(pairs), seed)], pairs_per_batch):
             batch = collate([(rows[int(i)], int(t)) for i, t in batch_units])
             batch = {k: v.to(device) for k, v in batch.items()}
-            with autocast(mixed_precision, width=model_width(model.config)):
+            with autocast(mixed_precision, width=width):
                 out = model(**batch)
             correct += float(out.i2a_accuracy) * len(batch_units)
             total += len(batch_units)
@@ -181,7 +183,7 @@ def matching_accuracies(
         for batch_rows in _batches(_shuffled(len(rows), seed), episodes_per_batch):
             batch = collate_ep([rows[int(i)] for i in batch_rows])
             batch = {k: v.to(device) for k, v in batch.items()}
-            with autocast(mixed_precision, width=model_width(model.config)):
+            with autocast(mixed_precision, width=width):
                 out = model(**batch)
             correct += float(out.t2i_accuracy) * len(batch_rows)
             total += len(batch_rows)

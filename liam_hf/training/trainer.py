@@ -319,17 +319,11 @@ def combine_losses(
 
 def planned_model_width(cfg: TrainConfig) -> int:
     """`model_width` of the model the stage builds, read before it exists (the accelerator comes first)."""
-    import inspect
-
-    from liam_hf.modeling.configuration_liam import LiamConfig, lookup_open_clip_config
+    from liam_hf.modeling.configuration_liam import LiamConfig
 
     if cfg.init_from:
         return model_width(read_model_folder(cfg.init_from))
-    values = dict(cfg.model)
-    values.setdefault("hidden_size", inspect.signature(LiamConfig.__init__).parameters["hidden_size"].default)
-    if values.get("clip_model_config") is None:
-        values["clip_model_config"] = lookup_open_clip_config(values.get("clip_model_name", "ViT-B-32"))
-    return model_width(values)
+    return model_width(LiamConfig(**{k: v for k, v in cfg.model.items() if k != "clip_pretrained"}))
 
 
 def make_accelerator(cfg: TrainConfig) -> Any:
