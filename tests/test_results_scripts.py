@@ -122,3 +122,36 @@ def test_demo_readme_renders_the_seed_table_only_where_demo_seeds_ran(tmp_path) 
     text, table = demo_readme._seeds(tmp_path)
     assert "--seeds 0 1`" in text and "1 of the 2 seeds lead" in text.replace("\n", " ")
     assert table == "| seed | table |"
+
+
+def test_instruction_probe_swaps_whole_direction_words_keeping_capitals() -> None:
+    import instruction_probe
+
+    swap = instruction_probe.swap_directions
+    assert swap("Turn Left and go right.") == "Turn Right and go left."
+    assert swap("Head to the sofa on your left.") == "Head to the sofa on your right."
+    assert swap("The leftover bread, rightly.") == "The leftover bread, rightly."
+
+
+def test_instruction_probe_of_a_model_blind_to_language_finds_nothing_to_follow(tmp_path_factory) -> None:
+    import instruction_probe
+    import torch
+    from conftest import tiny_liam_config
+    from liam_hf.modeling.modeling_liam import LiamForActionPrediction
+    from liam_hf.processing.processing_liam import LiamProcessor
+    from training_utils import synthetic_root
+
+    from liam_hf import hub
+    from liam_hf.data.rows import load_rows
+
+    data = synthetic_root(tmp_path_factory)
+    torch.manual_seed(0)
+    model = LiamForActionPrediction(tiny_liam_config(use_map=False, use_language=False))
+    processor = LiamProcessor.from_config(model.config)
+    folder = hub.save_model_folder(model, processor, tmp_path_factory.mktemp("model"))
+    result = instruction_probe.probe(str(folder), str(data), "train")
+    rows = instruction_probe.turn_episodes(load_rows(str(data), "train", annotations="first"))
+    assert result["episodes"] == len(rows) > 0
+    assert 0.0 <= result["first_step_accuracy"] <= 1.0
+    assert result["follows_swap"] == 0.0 and result["probability_shift"] == 0.0
+    assert -1.0 <= result["sentence_cosine"] < 1.0
