@@ -3,7 +3,9 @@
 The pipeline is `build_feature_cache` as training runs it: read rows, decode the 300 x 300 PNG frames and
 preprocess them (in a background thread, one trial ahead of the image tower), the CLIP image tower
 (ViT-B-32 config, random weights, fp32), the instruction's word features from the text cache (built once
-before, as `liam train` builds it before the feature cache), write the Arrow cache. Every run starts with an
+before, as `liam train` builds it before the feature cache), write the Arrow cache. The backbone's fingerprint
+(a hash of the weights, once per cache) is computed before too, as `liam train` computes it to name the cache
+folder and hands it to the build. Every run starts with an
 empty in-memory frame cache, as a fresh process does. The reference encodes the same number of
 already-preprocessed frames with `get_image_features` at the same batch size. `efficiency` is the
 pipeline's frames per second over the reference's.
@@ -55,11 +57,19 @@ def measure(trials: int, repeats: int) -> dict[str, Any]:
         size = model.config.image_size
         pixels = torch.randn(frames, 3, size, size)
         text = text_lookup_for(rows, model, processor, model.config.language_granularity, root=work / "text")
+        fingerprint = model.clip_fingerprint(processor)
 
         def pipeline() -> None:
             PIXELS.clear()
             build_feature_cache(
-                rows, model, processor, work / "cache", batch_size=BATCH, overwrite=True, text_lookup=text
+                rows,
+                model,
+                processor,
+                work / "cache",
+                batch_size=BATCH,
+                overwrite=True,
+                text_lookup=text,
+                fingerprint=fingerprint,
             )
 
         @torch.no_grad()

@@ -404,3 +404,17 @@ def test_frames_of_consecutive_trials_reach_the_tower_in_full_batches(processor,
     for row in many:
         own = reference.get_image_features(pixel_values(processor, list(row["frames"])))
         np.testing.assert_allclose(lookup(row)["image_embeds"], own.numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_a_fingerprint_the_caller_computed_is_recorded_without_hashing_the_weights_again(
+    rows, processor, tmp_path: Path, monkeypatch
+) -> None:
+    enc = FakeEncoder(0)
+    fingerprint = enc.clip_fingerprint()
+    hashed = []
+    monkeypatch.setattr(enc, "clip_fingerprint", lambda processor=None: hashed.append(1) or fingerprint)
+    out = build_feature_cache(rows, enc, processor, tmp_path / "given", fingerprint=fingerprint)
+    assert hashed == [] and read_cache_info(out)["fingerprint"] == fingerprint
+    assert len(load_feature_cache(out, fingerprint)) == len(rows)
+    build_feature_cache(rows, enc, processor, tmp_path / "hashed")
+    assert hashed == [1]

@@ -345,13 +345,17 @@ def build_feature_cache(
     autocast_dtype: Any = None,
     overwrite: bool = False,
     text_lookup: Any = None,
+    fingerprint: str | None = None,
 ) -> Path:
     """Encode every row's instruction (at ``granularity``) and frames; save to ``out_dir`` atomically.
 
     ``dataset``: rows of ``load_alfred`` (a Dataset or an IterableDataset). ``granularity`` defaults to the
     processor's ``language_granularity``. ``autocast_dtype`` (e.g. torch.bfloat16) speeds up CPU encoding;
     features are stored as float32. ``text_lookup`` (a ``liam_hf.data.text_cache.TextLookup``) serves word /
-    sentence text features instead of running the text tower per row. Returns the cache folder.
+    sentence text features instead of running the text tower per row. ``fingerprint``: the encoder's
+    ``clip_fingerprint(processor)`` when the caller has just computed it (training names the cache folder by
+    it), so the weights are not hashed a second time; by default they are hashed beside the encoding. Returns
+    the cache folder.
     """
     granularity = granularity or getattr(processor, "language_granularity", "word")
     if granularity not in GRANULARITIES:
@@ -363,11 +367,15 @@ def build_feature_cache(
         raise TypeError(f"the encoder ({type(encoder).__name__}) needs clip_fingerprint(processor) -> str")
     start = time.time()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="liam-fingerprint") as pool:
-        # hashing the weights (seconds for a ViT-B) runs beside the encoding; nothing changes them meanwhile
-        fingerprint = pool.submit(encoder.clip_fingerprint, processor)
+        # hashing the weights (0.5 s for a ViT-B-32) runs beside the encoding; nothing changes them meanwhile
+        if fingerprint is None:
+            hashed = pool.submit(encoder.clip_fingerprint, processor)
+        else:
+            hashed = Future()
+            hashed.set_result(fingerprint)
         dim = _probe_dim(encoder, processor, granularity)
         enc = _Encoder(encoder, processor, granularity, batch_size, device, autocast_dtype, text_lookup)
-        return _build(dataset, enc, dim, out, fingerprint, start)
+        return _build(dataset, enc, dim, out, hashed, start)
 
 
 def _build(dataset: Any, enc: _Encoder, dim: int, out: Path, fingerprint: Future, start: float) -> Path:

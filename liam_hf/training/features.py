@@ -151,6 +151,7 @@ def feature_lookup(
                 autocast_dtype=dtype,
                 overwrite=True,
                 text_lookup=text,
+                fingerprint=fingerprint,
             )
     lookup = FeatureLookup(load_feature_cache(path, fingerprint, granularity=granularity))
     missing = lookup.uncovered(rows.select_columns(_ROW_COLUMNS))
