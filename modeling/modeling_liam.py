@@ -266,14 +266,40 @@ class LiamDropout(nn.Dropout):
         return dropout(x, self.p, self.training)
 
 
+#: Rows up to which `LiamLinear` on a CPU computes `W @ x^T`: a cached agent step pushes 1 to 3 rows through
+#: each linear, where torch's `x @ W^T` kernel reads a weight that is not in the CPU's cache at half the
+#: speed (benchmarks/small_m_linear.py, "cold" rows).
+FEW_ROWS = 4
+
+
+class LiamLinear(nn.Linear):
+    """`nn.Linear` that computes a few rows on a CPU as `W @ x^T`, which streams the weight row by row.
+
+    Same parameters and state dict as `nn.Linear`; outputs equal it up to float rounding (the sums run in
+    another order). Training (a gradient to compute) and every other device take `nn.Linear`'s path.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        rows = x.numel() // self.in_features
+        grad = torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad)
+        if x.device.type != "cpu" or grad or not 0 < rows <= FEW_ROWS:
+            return super().forward(x)
+        flat = x.reshape(rows, self.in_features).t()
+        if self.bias is None:
+            out = self.weight @ flat
+        else:
+            out = torch.addmm(self.bias.unsqueeze(1), self.weight, flat)
+        return out.t().contiguous().view(*x.shape[:-1], self.out_features)
+
+
 class LiamAdapter(nn.Module):
     """CLIP feature -> hidden: `GELU(Linear(d, h))` plus `LN(Dropout(Linear(GELU(Linear(d, 256)))))`."""
 
     def __init__(self, in_dim: int, config: LiamConfig) -> None:
         super().__init__()
-        self.shortcut = nn.Linear(in_dim, config.hidden_size)
-        self.down = nn.Linear(in_dim, config.adapter_hidden_size)
-        self.up = nn.Linear(config.adapter_hidden_size, config.hidden_size)
+        self.shortcut = LiamLinear(in_dim, config.hidden_size)
+        self.down = LiamLinear(in_dim, config.adapter_hidden_size)
+        self.up = LiamLinear(config.adapter_hidden_size, config.hidden_size)
         self.act = nn.GELU()
         self.dropout = LiamDropout(config.adapter_dropout)
         self.norm = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
@@ -329,7 +355,7 @@ class LiamMapEncoder(nn.Module):
         self.conv1 = nn.Conv2d(config.map_channels, 16, kernel_size=3, padding=1)
         self.conv2 = nn.Conv2d(16, 32, kernel_size=3, padding=1)
         self.pool = nn.MaxPool2d(2)
-        self.proj = nn.Linear(32 * (config.map_size // 2) ** 2, config.hidden_size)
+        self.proj = LiamLinear(32 * (config.map_size // 2) ** 2, config.hidden_size)
         self.act = nn.GELU()
 
     def _conv_act(self, conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
@@ -459,10 +485,10 @@ class LiamAttention(nn.Module):
         super().__init__()
         self.num_heads = config.num_attention_heads
         self.head_dim = config.hidden_size // config.num_attention_heads
-        self.q_proj = nn.Linear(config.hidden_size, config.hidden_size)
-        self.k_proj = nn.Linear(config.hidden_size, config.hidden_size)
-        self.v_proj = nn.Linear(config.hidden_size, config.hidden_size)
-        self.out_proj = nn.Linear(config.hidden_size, config.hidden_size)
+        self.q_proj = LiamLinear(config.hidden_size, config.hidden_size)
+        self.k_proj = LiamLinear(config.hidden_size, config.hidden_size)
+        self.v_proj = LiamLinear(config.hidden_size, config.hidden_size)
+        self.out_proj = LiamLinear(config.hidden_size, config.hidden_size)
         self.dropout = config.attention_dropout
 
     def forward(
@@ -513,8 +539,8 @@ class LiamEncoderLayer(nn.Module):
         super().__init__()
         self.self_attn = LiamAttention(config)
         self.norm1 = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
-        self.fc1 = nn.Linear(config.hidden_size, config.intermediate_size)
-        self.fc2 = nn.Linear(config.intermediate_size, config.hidden_size)
+        self.fc1 = LiamLinear(config.hidden_size, config.intermediate_size)
+        self.fc2 = LiamLinear(config.intermediate_size, config.hidden_size)
         self.norm2 = nn.LayerNorm(config.hidden_size, eps=config.layer_norm_eps)
         self.act = ACT2FN[config.hidden_act]
         self.dropout = LiamDropout(config.dropout)
@@ -1179,11 +1205,11 @@ class LiamForActionPrediction(LiamSteppingMixin, LiamPreTrainedModel):
         self.embed_norm = nn.LayerNorm(h, eps=config.layer_norm_eps)
         self.embed_dropout = LiamDropout(config.dropout)
         self.layers = nn.ModuleList([LiamEncoderLayer(config) for _ in range(config.num_hidden_layers)])
-        self.action_head = nn.Linear(h, h)
-        self.action_decoder = nn.Linear(h, config.num_actions, bias=False)
-        self.object_skip = nn.Linear(d, h)
-        self.object_head = nn.Linear(h, config.num_objects)
-        self.progress_head = nn.Linear(h, 1)
+        self.action_head = LiamLinear(h, h)
+        self.action_decoder = LiamLinear(h, config.num_actions, bias=False)
+        self.object_skip = LiamLinear(d, h)
+        self.object_head = LiamLinear(h, config.num_objects)
+        self.progress_head = LiamLinear(h, 1)
         self.post_init()
         self._apply_freeze()
 

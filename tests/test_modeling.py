@@ -559,3 +559,21 @@ def test_open_clip_backbones_survive_save_and_load(name, tmp_path):
     loaded = LiamForActionPrediction.from_pretrained(tmp_path).eval()
     for a, b in zip(outputs(model, **inputs), outputs(loaded, **inputs), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+
+def test_liam_linear_equals_nn_linear_on_few_rows_and_is_nn_linear_when_training():
+    from liam_hf.modeling.modeling_liam import FEW_ROWS, LiamLinear
+
+    torch.manual_seed(0)
+    fast, plain = LiamLinear(48, 40), torch.nn.Linear(48, 40)
+    plain.load_state_dict(fast.state_dict())
+    no_bias = LiamLinear(48, 40, bias=False)
+    for shape in [(1, 48), (FEW_ROWS, 48), (1, 3, 48), (2, 2, 48), (FEW_ROWS + 1, 48), (0, 48)]:
+        x = torch.randn(*shape)
+        with torch.no_grad():
+            torch.testing.assert_close(fast(x), plain(x), rtol=0, atol=1e-6)
+            assert fast(x).shape == (*shape[:-1], 40) and fast(x).is_contiguous()
+            torch.testing.assert_close(no_bias(x), x @ no_bias.weight.t(), rtol=0, atol=1e-6)
+    x = torch.randn(1, 3, 48, requires_grad=True)
+    assert torch.equal(fast(x), plain(x))  # a gradient to compute: nn.Linear's own kernel
+    assert list(fast.state_dict()) == ["weight", "bias"]
