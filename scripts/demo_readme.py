@@ -24,8 +24,10 @@ from liam_hf.commands.demo import SPLITS
 REPO = Path(__file__).resolve().parent.parent
 DEMO_RESULTS = REPO / "results" / "demo"
 RUN_FILES = ("results.md", "results.json", "demo_summary.json")
-#: Written by scripts/demo_seeds.py into the same folder when it ran on the demo.
+#: Written into the run's results folder by scripts/demo_seeds.py and by scripts/instruction_probe.py (its
+#: --json) when they ran on the demo.
 SEED_FILES = ("seeds.md", "seeds.json")
+PROBE_FILE = "instruction_probe.json"
 SECTION_START = "### The demo's numbers\n\n"
 SECTION_END = "The demo lets each step see all previous actions"
 #: Issue 12's goals for the demo: wall time, and the lead over every baseline in points.
@@ -110,6 +112,26 @@ def _seeds(demo_results: Path) -> list[str]:
     return [_fill(text), (demo_results / "seeds.md").read_text().strip()]
 
 
+def _probe(demo_results: Path) -> list[str]:
+    """The instruction-probe paragraph, when scripts/instruction_probe.py ran on this demo's model."""
+    if not (demo_results / PROBE_FILE).is_file():
+        return []
+    probe = json.loads((demo_results / PROBE_FILE).read_text())
+    split, follows = probe["split"], probe["follows_swap"]
+    text = (
+        f"Does the model follow its instruction? `python scripts/instruction_probe.py --model_path "
+        f"demo_out/train --data_source demo_out/data --split {split} --json "
+        f"demo_out/results/{PROBE_FILE}`: of the {probe['episodes']} {split} episodes whose first action is "
+        f"a turn that their first step sentence names, the model's first action is right in "
+        f"{100 * probe['first_step_accuracy']:.1f}%, and with \"left\" and \"right\" swapped in every "
+        f"sentence it turns the other way in {100 * follows:.1f}%: it "
+        f"{'follows' if follows >= 0.5 else 'does not follow'} the instruction's turn words. Its text tower "
+        f"gives a first step sentence and its swapped twin features of cosine {probe['sentence_cosine']:.3f} "
+        "(`benchmarks/BENCHMARKS.md`, \"What the demo model reads of its instruction\")."
+    )
+    return [_fill(text)]
+
+
 def render_section(demo_results: Path = DEMO_RESULTS) -> str:
     """The body of README's demo section, from the run's files in `demo_results`."""
     markdown = (demo_results / "results.md").read_text()
@@ -137,6 +159,7 @@ def render_section(demo_results: Path = DEMO_RESULTS) -> str:
         _table(markdown, "**valid_unseen**"),
         _table(markdown, "| policy"),
         _fill(_closed_loop(summary)),
+        *_probe(demo_results),
         _fill(_time(summary)),
     ]
     return "\n\n".join(parts) + "\n\n"
@@ -164,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         DEMO_RESULTS.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:
             shutil.copyfile(source / name, DEMO_RESULTS / name)
-        for name in SEED_FILES:  # a seed table of an earlier run must not stay beside this one's
+        for name in (*SEED_FILES, PROBE_FILE):  # an earlier run's must not stay beside this one's
             if (source / name).is_file():
                 shutil.copyfile(source / name, DEMO_RESULTS / name)
             else:

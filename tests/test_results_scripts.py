@@ -155,3 +155,15 @@ def test_instruction_probe_of_a_model_blind_to_language_finds_nothing_to_follow(
     assert 0.0 <= result["first_step_accuracy"] <= 1.0
     assert result["follows_swap"] == 0.0 and result["probability_shift"] == 0.0
     assert -1.0 <= result["sentence_cosine"] < 1.0
+
+
+def test_demo_readme_renders_the_instruction_probe_only_where_it_ran(tmp_path) -> None:
+    import demo_readme
+
+    assert demo_readme._probe(tmp_path) == []
+    probe = {"split": "valid_unseen", "episodes": 20, "first_step_accuracy": 0.25, "follows_swap": 0.0}
+    (tmp_path / demo_readme.PROBE_FILE).write_text(json.dumps({**probe, "sentence_cosine": 0.977}))
+    (text,) = demo_readme._probe(tmp_path)
+    text = text.replace("\n", " ")
+    assert "of the 20 valid_unseen episodes" in text and "right in 25.0%" in text
+    assert "other way in 0.0%: it does not follow" in text and "cosine 0.977" in text
