@@ -319,3 +319,54 @@ def test_evaluate_an_image_model_on_frameless_data_fails_before_work(tmp_path, c
     err = capsys.readouterr().err
     assert "fewer frames than actions" in err and "use_images=false" in err, err
     assert not (tmp_path / "eval").exists()  # refused before any computation
+
+
+
+def test_library_bars_follow_the_progress_bar_option(monkeypatch):
+    import io
+
+    import datasets
+    import huggingface_hub
+    from transformers.utils import logging as transformers_logging
+
+    from liam_hf.commands import cli
+
+    for name in cli.LIBRARY_BAR_VARIABLES:
+        monkeypatch.setenv(name, "0")  # restored at teardown, whatever the function writes
+
+    def enable() -> None:
+        huggingface_hub.utils.enable_progress_bars()
+        datasets.enable_progress_bars()
+        transformers_logging.enable_progress_bar()
+
+    def shown() -> tuple[bool, bool]:
+        return datasets.is_progress_bar_enabled(), transformers_logging.is_progress_bar_enabled()
+
+    before = (shown(), huggingface_hub.utils.are_progress_bars_disabled())
+    try:
+        enable()
+        assert not cli.quiet_library_bars(True, Terminal()) and shown() == (True, True)
+        assert cli.quiet_library_bars(True, io.StringIO()) and shown() == (False, False)
+        assert all(os.environ[name] == "1" for name in cli.LIBRARY_BAR_VARIABLES)
+        enable()
+        assert cli.quiet_library_bars(False, Terminal()) and shown() == (False, False)
+    finally:
+        enable()
+        (datasets_on, transformers_on), hub_off = before
+        if hub_off:
+            huggingface_hub.utils.disable_progress_bars()
+        if not datasets_on:
+            datasets.disable_progress_bars()
+        if not transformers_on:
+            transformers_logging.disable_progress_bar()
+
+
+def test_main_applies_the_progress_bar_option_to_the_libraries(monkeypatch, tmp_path):
+    from liam_hf.commands import cli
+
+    seen = []
+    monkeypatch.setattr(cli, "quiet_library_bars", lambda progress_bar: seen.append(progress_bar))
+    monkeypatch.setattr(cli, "run_command", lambda command, cfg: None)
+    assert cli.main(["demo", "--out", str(tmp_path / "demo"), "--no-progress_bar"]) == 0
+    assert cli.main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    assert seen == [False, True]

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import inspect
 import logging
+import os
 import sys
 import types
 from typing import Any, Literal, Union, get_args, get_origin
@@ -285,6 +286,33 @@ def user_errors() -> tuple[type[BaseException], ...]:
     return (ConfigError, CheckpointError, DataError, PredictionsFormatError, FileNotFoundError)
 
 
+#: The switches datasets and huggingface_hub (whose switch transformers' bars follow) read at import.
+LIBRARY_BAR_VARIABLES = ("HF_DATASETS_DISABLE_PROGRESS_BARS", "HF_HUB_DISABLE_PROGRESS_BARS")
+
+
+def quiet_library_bars(progress_bar: bool, stream: Any = None) -> bool:
+    """Hide datasets' and transformers' own bars ("Generating train split", "Loading weights") as liam's.
+
+    liam's bars draw only with `progress_bar` on a terminal; the libraries' drew everywhere, so logs of
+    `--no-progress_bar` runs filled with their frames. Set through the environment for libraries not imported
+    yet (and worker processes), and through their switches for those already imported. Returns whether they
+    were hidden.
+    """
+    stream = sys.stderr if stream is None else stream
+    if progress_bar and stream.isatty():
+        return False
+    os.environ.update(dict.fromkeys(LIBRARY_BAR_VARIABLES, "1"))
+    if "huggingface_hub" in sys.modules:
+        sys.modules["huggingface_hub"].utils.disable_progress_bars()
+    if "datasets" in sys.modules:
+        sys.modules["datasets"].disable_progress_bars()
+    if "transformers" in sys.modules:
+        from transformers.utils import logging as transformers_logging
+
+        transformers_logging.disable_progress_bar()
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `liam` console script."""
     parser = build_parser()
@@ -294,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(ns)
     except ConfigError as exc:
         parser.exit(2, f"liam {ns.command}: error: {exc}\n")
+    quiet_library_bars(getattr(cfg, "progress_bar", True))
     try:
         run_command(ns.command, cfg)
     except Exception as exc:
