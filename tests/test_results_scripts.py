@@ -133,7 +133,7 @@ def test_instruction_probe_swaps_whole_direction_words_keeping_capitals() -> Non
     assert swap("The leftover bread, rightly.") == "The leftover bread, rightly."
 
 
-def test_instruction_probe_of_a_model_blind_to_language_finds_nothing_to_follow(tmp_path_factory) -> None:
+def test_instruction_probe_moves_only_a_model_that_reads_language(tmp_path_factory) -> None:
     import instruction_probe
     import torch
     from conftest import tiny_liam_config
@@ -145,16 +145,21 @@ def test_instruction_probe_of_a_model_blind_to_language_finds_nothing_to_follow(
     from liam_hf.data.rows import load_rows
 
     data = synthetic_root(tmp_path_factory)
-    torch.manual_seed(0)
-    model = LiamForActionPrediction(tiny_liam_config(use_map=False, use_language=False))
-    processor = LiamProcessor.from_config(model.config)
-    folder = hub.save_model_folder(model, processor, tmp_path_factory.mktemp("model"))
-    result = instruction_probe.probe(str(folder), str(data), "train")
+
+    def probe(use_language: bool) -> dict:
+        torch.manual_seed(0)
+        model = LiamForActionPrediction(tiny_liam_config(use_map=False, use_language=use_language))
+        processor = LiamProcessor.from_config(model.config)
+        folder = hub.save_model_folder(model, processor, tmp_path_factory.mktemp("model"))
+        return instruction_probe.probe(str(folder), str(data), "train")
+
+    blind, reading = probe(use_language=False), probe(use_language=True)
     rows = instruction_probe.turn_episodes(load_rows(str(data), "train", annotations="first"))
-    assert result["episodes"] == len(rows) > 0
-    assert 0.0 <= result["first_step_accuracy"] <= 1.0
-    assert result["follows_swap"] == 0.0 and result["probability_shift"] == 0.0
-    assert -1.0 <= result["sentence_cosine"] < 1.0
+    assert blind["episodes"] == reading["episodes"] == len(rows) > 0
+    assert 0.0 <= blind["first_step_accuracy"] <= 1.0
+    assert blind["follows_swap"] == 0.0 and blind["probability_shift"] == 0.0
+    assert reading["probability_shift"] != 0.0  # the swapped words reach a model that reads them
+    assert -1.0 <= reading["sentence_cosine"] < 1.0
 
 
 def test_demo_readme_renders_the_instruction_probe_only_where_it_ran(tmp_path) -> None:
