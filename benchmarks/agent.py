@@ -8,7 +8,9 @@
 * `e2e_peak_fraction`: the whole decision as `LiamAgent.act` runs it (a raw 300 x 300 frame and a map in,
   action out: preprocessing, the CLIP image tower at batch 1, the fusion step) against the image tower's
   FLOP count over the fp32 matmul peak measured in the same run (1.0 = the decision costs no more than the
-  tower at peak).
+  tower at peak). The agent's default encodes the frame on prepacked oneDNN weights
+  (`liam_hf.packed_linear`); `e2e_peak_fraction_plain_tower` is the same decision with
+  `pack_image_tower=False`, interleaved in the same loop.
 """
 
 from __future__ import annotations
@@ -85,7 +87,7 @@ def step_pair(model: Any, steps: int) -> tuple[Any, Any, float]:
     return cached, recompute, float((cached() - recompute()).abs().max())
 
 
-def _agent_decision(model: Any, steps: int) -> tuple[Any, float]:
+def _agent_decision(model: Any, steps: int, pack_image_tower: bool = True) -> tuple[Any, float]:
     """(the next LiamAgent.act on a raw frame after `steps` decisions, the image tower's FLOPs at batch 1)."""
     from liam_hf.processing.processing_liam import LiamProcessor
     from PIL import Image
@@ -93,7 +95,7 @@ def _agent_decision(model: Any, steps: int) -> tuple[Any, float]:
     from liam_hf.agent import LiamAgent
 
     processor = LiamProcessor.from_config(model.config)
-    agent = LiamAgent(model, processor)
+    agent = LiamAgent(model, processor, pack_image_tower=pack_image_tower)
     agent.reset("put a washed apple on the counter")
     rng = np.random.default_rng(0)
     frames = [Image.fromarray(rng.integers(0, 256, (300, 300, 3), dtype=np.uint8)) for _ in range(4)]
@@ -132,16 +134,19 @@ def measure(lengths: tuple[int, ...], repeats: int, agent_steps: int) -> dict[st
             out.update(cached_step_ms=1e3 * t["cached"], weight_copy_ms=1e3 * t["copy"])
             out["weight_read_ratio"] = t["cached"] / t["copy"]
     decide, tower_flops = _agent_decision(model, agent_steps)
+    decide_plain, _ = _agent_decision(model, agent_steps, pack_image_tower=False)
     peak, peak_flops = matmul_fn()
-    t = interleaved({"decision": decide, "peak": peak}, repeats)
+    t = interleaved({"decision": decide, "decision_plain_tower": decide_plain, "peak": peak}, repeats)
     peak_gflops = peak_flops / t["peak"] / 1e9
     ideal = tower_flops / (peak_gflops * 1e9)
     out.update(
         e2e_decision_ms=1e3 * t["decision"],
+        e2e_decision_plain_tower_ms=1e3 * t["decision_plain_tower"],
         e2e_after_steps=agent_steps,
         image_tower_gflop=tower_flops / 1e9,
         tower_at_peak_ms=1e3 * ideal,
         fp32_peak_gflops=peak_gflops,
         e2e_peak_fraction=ideal / t["decision"],
+        e2e_peak_fraction_plain_tower=ideal / t["decision_plain_tower"],
     )
     return out

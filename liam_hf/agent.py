@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from liam_hf.modeling.modeling_liam import LiamEpisodes, LiamForActionPrediction
+from liam_hf.modeling.modeling_liam import LiamEpisodes, LiamForActionPrediction, eval_mode
+from liam_hf.packed_linear import PackedLinears, packing_available
 from liam_hf.processing.processing_liam import STOP_ACTION
 
 
@@ -62,6 +63,10 @@ class LiamAgent:
         do_sample: sample each action from softmax(logits / temperature) instead of the argmax.
         temperature: sampling temperature (> 0).
         seed: seed of the sampling generator (None: torch's default generator).
+        pack_image_tower: encode each step's frames with the image tower's linears on prepacked oneDNN
+            weights where that is faster (`liam_hf.packed_linear`: a CPU, fp32, one frame or so at a time).
+            The features equal the plain tower's up to float rounding; it keeps a packed copy of the tower's
+            weights (about 350 MB for ViT-B-32). False: the plain tower, bit for bit as in training.
     """
 
     def __init__(
@@ -72,6 +77,7 @@ class LiamAgent:
         do_sample: bool = False,
         temperature: float = 1.0,
         seed: int | None = None,
+        pack_image_tower: bool = True,
     ) -> None:
         if do_sample and not temperature > 0:
             raise ValueError(f"temperature must be > 0 to sample; got {temperature}")
@@ -83,6 +89,7 @@ class LiamAgent:
         self.temperature = temperature
         self._generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self.episodes: LiamEpisodes | None = None
+        self._packed = PackedLinears() if pack_image_tower and packing_available() else None
 
     @property
     def device(self) -> torch.device:
@@ -154,7 +161,11 @@ class LiamAgent:
                 pixels.append(frame)  # already CLIP-preprocessed
             else:
                 pixels.append(self.processor.preprocess_images([frame], where=self._where("frame", i))[0])
-        return {"pixel_values": torch.stack(pixels).to(self.device)}
+        pixel_values = torch.stack(pixels).to(self.device)
+        if self._packed is None:
+            return {"pixel_values": pixel_values}
+        with torch.no_grad(), eval_mode(self.model), self._packed:
+            return {"image_embeds": self.model.get_image_features(pixel_values)}
 
     def _map_inputs(self, semantic_maps: Sequence[Any]) -> dict[str, torch.Tensor]:
         config = self.model.config

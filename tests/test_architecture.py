@@ -17,18 +17,20 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: The layers below training and evaluation: what both may import.
 _BELOW_TRAINING = {
-    "modeling", "processing", "precision", "data", "synthetic", "config_files", "loading", "agent",
+    "modeling", "processing", "precision", "packed_linear", "data", "synthetic", "config_files", "loading",
+    "agent",
 }  # fmt: skip
 #: layer -> the liam_hf layers it may import (itself always allowed). docs/architecture.md explains each.
 ALLOWED: dict[str, set[str]] = {
     "modeling": set(),
     "processing": set(),
     "precision": set(),
+    "packed_linear": set(),
     "data": {"processing"},
     "synthetic": {"processing", "data"},
     "config_files": {"modeling"},
     "loading": {"modeling", "processing"},
-    "agent": {"modeling", "processing", "precision"},
+    "agent": {"modeling", "processing", "precision", "packed_linear"},
     "hub": {"modeling", "processing"},
     "package": {"agent", "hub", "modeling", "processing"},
     "training": _BELOW_TRAINING | {"hub"},
