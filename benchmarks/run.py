@@ -30,6 +30,7 @@ from benchmarks.common import (
     interleaved,
     matmul_fn,
     sample_lengths,
+    timed,
 )
 
 SECTIONS = (
@@ -42,6 +43,19 @@ QUICK = {"episodes": 4, "raw_episodes": 1, "repeats": 2, "agent_repeats": 5, "fe
          "data_episodes": 64, "help_repeats": 1, "synthetic_trials": 8, "agent_steps": 20}  # fmt: skip
 AGENT_LENGTHS = (25, 50, 100, 200)
 LONGEST_ALFRED_EPISODE = 235
+#: Matrix sizes of the precision section, largest first, and the longest one bf16 matmul of it may take:
+#: where bf16 is emulated without any vector support (an AMD EPYC with AVX2 only: 0.25 GFLOP/s), a 2048 x 2048
+#: bf16 matmul takes over a minute, and the section a smaller matrix.
+MATMUL_SIZES = (2048, 1024, 512)
+MATMUL_CALL_BUDGET_S = 2.0
+
+
+def matmul_size(bf16_flops_per_s: float) -> int:
+    """The largest of MATMUL_SIZES whose bf16 matmul fits MATMUL_CALL_BUDGET_S at the given rate."""
+    for n in MATMUL_SIZES:
+        if 2.0 * n**3 / bf16_flops_per_s <= MATMUL_CALL_BUDGET_S:
+            return n
+    return MATMUL_SIZES[-1]
 
 
 def precision_section(repeats: int) -> dict[str, Any]:
@@ -51,8 +65,11 @@ def precision_section(repeats: int) -> dict[str, Any]:
     from liam_hf.precision import decide_precision
 
     choice, why = decide_precision("auto", "cuda" if torch.cuda.is_available() else "cpu")
-    fp32, flops = matmul_fn(dtype=torch.float32)
-    bf16, _ = matmul_fn(dtype=torch.bfloat16)
+    probe, probe_flops = matmul_fn(MATMUL_SIZES[-1], dtype=torch.bfloat16)
+    probe()
+    n = matmul_size(probe_flops / timed(probe))
+    fp32, flops = matmul_fn(n, dtype=torch.float32)
+    bf16, _ = matmul_fn(n, dtype=torch.bfloat16)
     t = interleaved({"fp32": fp32, "bf16": bf16}, repeats)
     return {
         "auto": "fp32" if choice == "no" else choice,
@@ -60,7 +77,7 @@ def precision_section(repeats: int) -> dict[str, Any]:
         "fp32_matmul_gflops": flops / t["fp32"] / 1e9,
         "bf16_matmul_gflops": flops / t["bf16"] / 1e9,
         "bf16_over_fp32": t["fp32"] / t["bf16"],
-        "matmul": "2048 x 2048",
+        "matmul": f"{n} x {n}",
     }
 
 

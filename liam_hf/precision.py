@@ -1,12 +1,13 @@
 """Mixed precision: the one rule for what `mixed_precision: auto` means, and the autocast context for it.
 
 bf16 autocast pays only where the hardware computes in bf16 natively: a CUDA GPU with bf16 support, or a
-CPU with AMX (amx_bf16) or AVX512_BF16. On any other CPU bf16 matmuls are emulated and about 4x slower
-than fp32 (measured: 33 vs 122 GFLOP/s on an AVX-512 Xeon without either extension), so `auto` picks fp32
-there. Even on a native-bf16 CPU a small model's matmuls are too small to gain from bf16 and pay for the
-per-shape kernels (measured: `liam demo`, widest layer 128, took 186 s in bf16 and 138 s in fp32 on an AMD
-EPYC with AVX512_BF16), so on a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The
-hardware is checked once per process and the choice is logged.
+CPU with AMX (amx_bf16) or AVX512_BF16. On any other CPU bf16 matmuls are emulated: about 4x slower than
+fp32 with AVX-512 (measured: 33 vs 122 GFLOP/s on a Xeon without either extension), over 500x with AVX2 only
+(0.30 vs 166 GFLOP/s on an AMD EPYC without AVX-512), so `auto` picks fp32 there. Even on a native-bf16
+CPU a small model's matmuls are too small to gain from bf16 and pay for the per-shape kernels (measured:
+`liam demo`, widest layer 128, took 186 s in bf16 and 138 s in fp32 on an AMD EPYC with AVX512_BF16), so on
+a CPU `auto` also asks for a model at least `CPU_BF16_MIN_WIDTH` wide. The hardware is checked once per
+process and the choice is logged.
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ def native_bf16(
         return True, f"CPU has {', '.join(native)}"
     return (
         False,
-        "CPU has neither AMX (amx_bf16) nor AVX512_BF16: bf16 would be emulated, ~4x slower than fp32",
+        "CPU has neither AMX (amx_bf16) nor AVX512_BF16: bf16 would be emulated, 4x (AVX-512) to 500x (AVX2) "
+        "slower than fp32",
     )
 
 

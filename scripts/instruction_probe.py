@@ -13,7 +13,11 @@ swapped; one that ignores them predicts the same. Reports, over those episodes:
 - `probability_shift`: mean drop of the expert's turn's probability when the words are swapped (in [-1, 1];
   0 for a model blind to the words);
 - `sentence_cosine`: mean cosine similarity of the text tower's pooled features of each first step sentence
-  and its swapped version (1 when the frozen text features cannot tell left from right).
+  and its swapped version (1 when the frozen text features cannot tell left from right);
+- `readout_accuracy`, `readout_follows_swap`: the same two figures for a logistic regression that reads the
+  turn from those features alone (standardised per dimension), fitted on the train split's episodes (on
+  `--split train`, the episodes it was fitted on). Where the readout follows the swap and the model does
+  not, the text features carry the direction and the fusion model has not learned to use it.
 """
 
 from __future__ import annotations
@@ -74,6 +78,47 @@ def _sentence_cosine(model: Any, processor: Any, sentences: list[str]) -> float:
     return float((features[:n] * features[n:]).sum(dim=-1).mean())
 
 
+def _first_sentence_features(model: Any, processor: Any, rows: list[dict[str, Any]]) -> torch.Tensor:
+    """(2, N, D) pooled text features of each first step sentence: as written, and with the words swapped."""
+    sentences = [r["instructions"][0] for r in rows]
+    ids = processor.encode_text(sentences + [swap_directions(s) for s in sentences])
+    with torch.no_grad():
+        return model.get_text_features(ids).float().view(2, len(rows), -1)
+
+
+def _is_left(rows: list[dict[str, Any]]) -> torch.Tensor:
+    return torch.tensor([TURNS[r["actions"][0]] == "left" for r in rows], dtype=torch.float32)
+
+
+def text_readout(
+    model: Any, processor: Any, fit_rows: list[dict[str, Any]], rows: list[dict[str, Any]], steps: int = 500
+) -> dict[str, float]:
+    """A logistic regression from the first step sentence's text features to its turn (module docstring).
+
+    Fitted on `fit_rows` by full-batch Adam from zero (deterministic), then read on `rows`, written and
+    swapped.
+    """
+    fit = _first_sentence_features(model, processor, fit_rows)[0]
+    mean, std = fit.mean(dim=0), fit.std(dim=0).clamp_min(1e-6)
+    x, target = (fit - mean) / std, _is_left(fit_rows)
+    weight = torch.zeros(x.shape[1], requires_grad=True)
+    bias = torch.zeros(1, requires_grad=True)
+    optimizer = torch.optim.Adam([weight, bias], lr=0.05)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        fit_loss = torch.nn.functional.binary_cross_entropy_with_logits(x @ weight + bias, target)
+        (fit_loss + 1e-3 * weight.square().sum()).backward()
+        optimizer.step()
+    with torch.no_grad():
+        features = (_first_sentence_features(model, processor, rows) - mean) / std
+        written, swapped = features @ weight + bias > 0
+    right = written == _is_left(rows).bool()
+    return {
+        "readout_accuracy": float(right.float().mean()),
+        "readout_follows_swap": float((right & (swapped != written)).float().mean()),
+    }
+
+
 def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
     """The four figures of the module docstring for the model on the split (annotation 0 of each trial)."""
     from liam_hf.data.collators import EpisodeCollator
@@ -95,6 +140,7 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         max_frames=1,
         with_labels=False,
     )
+    fit_rows = turn_episodes(load_rows(data_source, "train", annotations="first"))
     swapped = [{**r, "instructions": [swap_directions(s) for s in r["instructions"]]} for r in rows]
     written_p = _first_step_probabilities(model, collator, rows)
     swapped_p = _first_step_probabilities(model, collator, swapped)
@@ -111,6 +157,7 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         "follows_swap": float((right & (swapped_p.argmax(-1) == other)).float().mean()),
         "probability_shift": float((written_p[index, truth] - swapped_p[index, truth]).mean()),
         "sentence_cosine": _sentence_cosine(model, processor, [r["instructions"][0] for r in rows]),
+        **text_readout(model, processor, fit_rows, rows),
     }
 
 

@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import alfred_train_lengths, interleaved
-from benchmarks.run import headline, markdown
+from benchmarks.run import MATMUL_CALL_BUDGET_S, headline, markdown, matmul_size
 
 KEYS = [
     "precision",
@@ -64,6 +64,13 @@ def test_episode_lengths_count_the_low_actions_plus_stop(tmp_path: Path) -> None
     assert alfred_train_lengths(tmp_path).tolist() == [4, 8]
     with pytest.raises(FileNotFoundError, match="no ALFRED train annotations"):
         alfred_train_lengths(tmp_path / "missing")
+
+
+def test_the_precision_matmul_shrinks_where_bf16_is_emulated_slowly() -> None:
+    fast = 2 * 2048**3 / MATMUL_CALL_BUDGET_S  # exactly fits the budget at 2048
+    assert matmul_size(fast) == 2048
+    assert matmul_size(fast / 2) == 1024
+    assert matmul_size(0.25e9) == 512  # an AVX2-only EPYC's bf16: a 2048 matmul would take over a minute
 
 
 def test_interleaved_runs_each_function_every_round_and_reports_medians() -> None:

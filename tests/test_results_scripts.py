@@ -160,6 +160,46 @@ def test_instruction_probe_moves_only_a_model_that_reads_language(tmp_path_facto
     assert blind["follows_swap"] == 0.0 and blind["probability_shift"] == 0.0
     assert reading["probability_shift"] != 0.0  # the swapped words reach a model that reads them
     assert -1.0 <= reading["sentence_cosine"] < 1.0
+    assert 0.0 <= reading["readout_follows_swap"] <= reading["readout_accuracy"] <= 1.0
+
+
+def _readout_rows(n: int) -> list[dict]:
+    names = ["table", "sofa", "sink", "desk", "bed"]
+    return [
+        {
+            "actions": ["RotateLeft_90" if i % 2 else "RotateRight_90", "MoveAhead_25"],
+            "instructions": [f"Turn {'left' if i % 2 else 'right'} and go to the {names[i % 5]}.", "Stop."],
+        }
+        for i in range(n)
+    ]
+
+
+class _WordFeatures:
+    """A stand-in text tower: features count chosen words of each sentence (processor and model at once)."""
+
+    def __init__(self, words: list[str]) -> None:
+        self.words = words
+
+    def encode_text(self, sentences: list[str]) -> list[str]:
+        return sentences
+
+    def get_text_features(self, sentences: list[str]):
+        import torch
+
+        rows = [[float(s.lower().rstrip(".").split().count(w)) for w in self.words] for s in sentences]
+        return torch.tensor(rows)
+
+
+def test_instruction_probe_readout_follows_the_swap_only_where_the_features_hold_the_direction() -> None:
+    import instruction_probe
+
+    fit, rows = _readout_rows(40), _readout_rows(12)
+    direction = _WordFeatures(["left", "right", "table", "sofa"])
+    reads = instruction_probe.text_readout(direction, direction, fit, rows)
+    assert reads == {"readout_accuracy": 1.0, "readout_follows_swap": 1.0}
+    destinations = _WordFeatures(["table", "sofa", "sink"])  # no direction word in the features
+    blind = instruction_probe.text_readout(destinations, destinations, fit, rows)
+    assert blind["readout_follows_swap"] == 0.0
 
 
 def test_demo_readme_renders_the_instruction_probe_only_where_it_ran(tmp_path) -> None:
