@@ -44,8 +44,8 @@ QUICK = {"episodes": 4, "raw_episodes": 1, "repeats": 2, "agent_repeats": 5, "fe
 AGENT_LENGTHS = (25, 50, 100, 200)
 LONGEST_ALFRED_EPISODE = 235
 #: Matrix sizes of the precision section, largest first, and the longest one bf16 matmul of it may take:
-#: where bf16 is emulated without any vector support (an AMD EPYC with AVX2 only: 0.25 GFLOP/s), a 2048 x 2048
-#: bf16 matmul takes over a minute, and the section a smaller matrix.
+#: where bf16 is emulated with AVX2 only (an AMD EPYC without AVX-512: 0.30 GFLOP/s), a 2048 x 2048 bf16
+#: matmul takes about a minute, and the section measures a smaller matrix.
 MATMUL_SIZES = (2048, 1024, 512)
 MATMUL_CALL_BUDGET_S = 2.0
 

@@ -126,9 +126,18 @@ def _probe(demo_results: Path) -> list[str]:
         f"{100 * probe['first_step_accuracy']:.1f}%, and with \"left\" and \"right\" swapped in every "
         f"sentence it turns the other way in {100 * follows:.1f}%: it "
         f"{'follows' if follows >= 0.5 else 'does not follow'} the instruction's turn words. Its text tower "
-        f"gives a first step sentence and its swapped twin features of cosine {probe['sentence_cosine']:.3f} "
-        "(`benchmarks/BENCHMARKS.md`, \"What the demo model reads of its instruction\")."
+        f"gives a first step sentence and its swapped twin features of cosine {probe['sentence_cosine']:.3f}"
     )
+    if "readout_follows_swap" in probe:
+        readout = probe["readout_follows_swap"]
+        text += (
+            f"; yet a linear readout of those features, fitted on the train split, names the turn in "
+            f"{100 * probe['readout_accuracy']:.1f}% of the episodes and turns the other way with the "
+            f"swapped words in {100 * readout:.1f}%"
+        )
+        if readout > follows:
+            text += ": the direction reaches the fusion model, which has not learned to use it"
+    text += " (`benchmarks/BENCHMARKS.md`, \"What the demo model reads of its instruction\")."
     return [_fill(text)]
 
 

@@ -70,7 +70,7 @@ def test_the_precision_matmul_shrinks_where_bf16_is_emulated_slowly() -> None:
     fast = 2 * 2048**3 / MATMUL_CALL_BUDGET_S  # exactly fits the budget at 2048
     assert matmul_size(fast) == 2048
     assert matmul_size(fast / 2) == 1024
-    assert matmul_size(0.25e9) == 512  # an AVX2-only EPYC's bf16: a 2048 matmul would take over a minute
+    assert matmul_size(0.30e9) == 512  # an AVX2-only EPYC's bf16: a 2048 matmul takes about a minute
 
 
 def test_interleaved_runs_each_function_every_round_and_reports_medians() -> None:

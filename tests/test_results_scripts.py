@@ -212,3 +212,9 @@ def test_demo_readme_renders_the_instruction_probe_only_where_it_ran(tmp_path) -
     text = text.replace("\n", " ")
     assert "of the 20 valid_unseen episodes" in text and "right in 25.0%" in text
     assert "other way in 0.0%: it does not follow" in text and "cosine 0.977" in text
+    assert "readout" not in text  # a probe file from before the readout existed
+    readout = {"readout_accuracy": 0.9, "readout_follows_swap": 0.65}
+    (tmp_path / demo_readme.PROBE_FILE).write_text(json.dumps({**probe, "sentence_cosine": 0.977, **readout}))
+    text = demo_readme._probe(tmp_path)[0].replace("\n", " ")
+    assert "names the turn in 90.0%" in text and "other way with the swapped words in 65.0%" in text
+    assert "which has not learned to use it" in text
