@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from liam_hf.commands.cli import quiet_library_bars
 from liam_hf.commands.configs import DemoConfig
 from liam_hf.commands.demo import SPLITS, baseline_margins, train_end_to_end
 from liam_hf.config_files import load_config
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds")
     parser.add_argument("--config", help="the demo config the run used (default: the built-in defaults)")
     args = parser.parse_args(argv)
+    quiet_library_bars(False)  # no bars of its own, so none of datasets' or transformers' in its log either
     cfg = load_config(DemoConfig, args.config, overrides={"out": args.demo_out, "progress_bar": False})
     per_seed = {seed: seed_results(cfg, seed) for seed in args.seeds}
     results = Path(args.demo_out) / "results"

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
@@ -122,6 +124,21 @@ def test_demo_readme_renders_the_seed_table_only_where_demo_seeds_ran(tmp_path) 
     text, table = demo_readme._seeds(tmp_path)
     assert "--seeds 0 1`" in text and "1 of the 2 seeds lead" in text.replace("\n", " ")
     assert table == "| seed | table |"
+
+
+def test_demo_seeds_hides_the_libraries_bars_as_liam_does(monkeypatch, tmp_path) -> None:
+    import demo_seeds
+
+    calls = []
+    monkeypatch.setattr(demo_seeds, "quiet_library_bars", calls.append)
+
+    def stop(cfg, seed):
+        raise RuntimeError("stop before training")
+
+    monkeypatch.setattr(demo_seeds, "seed_results", stop)
+    with pytest.raises(RuntimeError, match="stop before training"):
+        demo_seeds.main(["--demo_out", str(tmp_path), "--seeds", "0"])
+    assert calls == [False]  # its log held datasets' "Generating train split" frames before
 
 
 def test_instruction_probe_swaps_whole_direction_words_keeping_capitals() -> None:
