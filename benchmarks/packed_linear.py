@@ -1,10 +1,11 @@
 """The image tower's linears on prepacked oneDNN weights (`liam_hf.packed_linear`) against torch's kernel.
 
-For the ViT-B-32 tower's weight shapes, GFLOP/s of `torch.nn.functional.linear` and of the same call inside
-`PackedLinears` at a range of row counts (the agent's tower multiplies 50 rows per frame), interleaved, with
-the largest output difference; rows above `PACKED_MAX_ROWS` fall back to torch's kernel inside the mode, so
-the packed operator is called directly there. Last, the full-size tower at batch 1, plain and inside the
-mode (`tower_ms`, `tower_speedup`, `tower_max_abs_diff`).
+For the ViT-B-32 tower's weight shapes, GFLOP/s of `torch.nn.functional.linear` and of the oneDNN operator
+that `PackedLinears` calls on a prepacked weight, at a range of row counts (the agent's tower multiplies 50
+rows per frame), interleaved, with the largest output difference. The operator is called directly, also at
+the row counts outside the mode's range (those are what set `PACKED_MIN_ROWS` and `PACKED_MAX_ROWS`). Last,
+the full-size tower at batch 1, plain and inside the mode (`tower_ms`, `tower_speedup`,
+`tower_max_abs_diff`).
 
     python -m benchmarks.packed_linear [--repeats 20] [--json FILE]
 """

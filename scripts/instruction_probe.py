@@ -120,7 +120,7 @@ def text_readout(
 
 
 def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
-    """The four figures of the module docstring for the model on the split (annotation 0 of each trial)."""
+    """The figures of the module docstring for the model on the split (annotation 0 of each trial)."""
     from liam_hf.data.collators import EpisodeCollator
     from liam_hf.data.rows import load_rows
     from liam_hf.loading import load_model
@@ -141,6 +141,8 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         with_labels=False,
     )
     fit_rows = turn_episodes(load_rows(data_source, "train", annotations="first"))
+    if not fit_rows:
+        raise SystemExit(f"{data_source} split train: no episode starts with a turn to fit the readout on")
     swapped = [{**r, "instructions": [swap_directions(s) for s in r["instructions"]]} for r in rows]
     written_p = _first_step_probabilities(model, collator, rows)
     swapped_p = _first_step_probabilities(model, collator, swapped)
