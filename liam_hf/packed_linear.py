@@ -66,6 +66,16 @@ class PackedLinears(TorchFunctionMode):
     def __len__(self) -> int:
         return len(self._packed)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or pickle without the packed weights, which are packed again on first use.
+
+        oneDNN's opaque tensors have no storage to copy.
+        """
+        return {**self.__dict__, "_packed": {}}
+
+    def __deepcopy__(self, memo: dict) -> PackedLinears:
+        return PackedLinears(self.min_rows, self.max_rows)
+
     def _usable(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
         tensors = (x, weight) if bias is None else (x, weight, bias)
         return (

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -127,3 +130,21 @@ def test_the_agent_on_the_packed_tower_decides_as_on_the_plain_one():
     for plain, packed in zip(steps[False], steps[True], strict=True):
         assert plain.action == packed.action and plain.object == packed.object
         assert (plain.action_logits - packed.action_logits).abs().max().item() <= 1e-4
+
+
+def test_an_agent_with_packed_weights_can_be_copied_and_pickled():
+    torch.manual_seed(0)
+    model = LiamForActionPrediction(tiny_liam_config(initializer_range=0.2)).eval()
+    processor = LiamProcessor.from_config(model.config)
+    frame = np.random.default_rng(0).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    semantic_map = np.zeros((4, 120, 120), dtype=np.float32)
+    agent = LiamAgent(model, processor)
+    agent.reset(["Put a mug on the table."])
+    agent.act(frame, semantic_map)
+    assert len(agent._packed) > 0  # oneDNN's opaque tensors: no storage to copy
+    twin = copy.deepcopy(agent)
+    restored = pickle.loads(pickle.dumps(agent._packed))
+    assert len(twin._packed) == 0 and len(restored) == 0 and restored.max_rows == agent._packed.max_rows
+    first, second = agent.act(frame, semantic_map), twin.act(frame, semantic_map)
+    assert first.action == second.action
+    assert (first.action_logits - second.action_logits).abs().max().item() <= 1e-5
