@@ -86,6 +86,7 @@ class PackedLinears(TorchFunctionMode):
             and (bias is None or (bias.ndim == 1 and bias.shape[0] == weight.shape[0]))
             and self.min_rows <= x.numel() // max(x.shape[-1], 1) <= self.max_rows
             and not _needs_grad(x, weight, bias)
+            and self._versioned(weight)
         )
 
     def _packed_weight(self, weight: torch.Tensor, rows: int) -> torch.Tensor:
@@ -96,6 +97,11 @@ class PackedLinears(TorchFunctionMode):
             entry = (weight, weight._version, packed)
             self._packed[key] = entry
         return entry[2]
+
+    @staticmethod
+    def _versioned(weight: torch.Tensor) -> bool:
+        """False for an inference tensor (made under `torch.inference_mode`): it keeps no version counter."""
+        return not weight.is_inference()
 
     def _linear(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         rows = x.numel() // x.shape[-1]

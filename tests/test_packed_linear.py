@@ -108,6 +108,16 @@ def test_other_convolutions_run_torchs_kernel_bit_for_bit(conv):
         assert torch.equal(got, conv(x)) and len(mode) == 0
 
 
+def test_a_weight_made_under_inference_mode_takes_torchs_kernel():
+    with torch.inference_mode():
+        weight, bias = _weights()  # inference tensors keep no version counter to check a packed copy against
+        x = torch.randn(8, 40)
+        mode = PackedLinears()
+        with mode:
+            got = F.linear(x, weight, bias)
+        assert torch.equal(got, F.linear(x, weight, bias)) and len(mode) == 0
+
+
 def test_a_mismatched_call_keeps_torchs_error():
     weight, bias = _weights()
     with torch.no_grad(), PackedLinears(), pytest.raises(RuntimeError, match="shape"):
