@@ -76,17 +76,22 @@ class PackedLinears(TorchFunctionMode):
     def __deepcopy__(self, memo: dict) -> PackedLinears:
         return PackedLinears(self.min_rows, self.max_rows)
 
-    def _usable(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
+    def _packable(
+        self, x: torch.Tensor, rows: int, weight: torch.Tensor, bias: torch.Tensor | None
+    ) -> bool:
+        """Whether `rows` rows of `x` times the 2-D `weight` take the packed kernel (module docstring).
+
+        An inference tensor (made under `torch.inference_mode`) keeps no version counter, so its weight is
+        not packed.
+        """
         tensors = (x, weight) if bias is None else (x, weight, bias)
         return (
             all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
             and weight.ndim == 2
-            and x.ndim >= 1
-            and x.shape[-1] == weight.shape[1]
             and (bias is None or (bias.ndim == 1 and bias.shape[0] == weight.shape[0]))
-            and self.min_rows <= x.numel() // max(x.shape[-1], 1) <= self.max_rows
+            and self.min_rows <= rows <= self.max_rows
             and not _needs_grad(x, weight, bias)
-            and self._versioned(weight)
+            and not weight.is_inference()
         )
 
     def _packed_weight(self, weight: torch.Tensor, rows: int) -> torch.Tensor:
@@ -97,11 +102,6 @@ class PackedLinears(TorchFunctionMode):
             entry = (weight, weight._version, packed)
             self._packed[key] = entry
         return entry[2]
-
-    @staticmethod
-    def _versioned(weight: torch.Tensor) -> bool:
-        """False for an inference tensor (made under `torch.inference_mode`): it keeps no version counter."""
-        return not weight.is_inference()
 
     def _linear(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         rows = x.numel() // x.shape[-1]
@@ -130,12 +130,10 @@ class PackedLinears(TorchFunctionMode):
             and x.shape[3] % kw == 0
         )
         n, c, h, w = x.shape
-        if not plain or not self.min_rows <= n * (h // kh) * (w // kw) <= self.max_rows:
+        flat_weight = weight.reshape(weight.shape[0], -1)
+        if not plain or not self._packable(x, n * (h // kh) * (w // kw), flat_weight, bias):
             return None
         patches = x.reshape(n, c, h // kh, kh, w // kw, kw).permute(0, 2, 4, 1, 3, 5).reshape(-1, c * kh * kw)
-        flat_weight = weight.reshape(weight.shape[0], -1)
-        if not self._usable(patches, flat_weight, bias):
-            return None
         out = self._linear(patches, flat_weight, bias)
         return out.view(n, h // kh, w // kw, weight.shape[0]).permute(0, 3, 1, 2)
 
@@ -144,7 +142,9 @@ class PackedLinears(TorchFunctionMode):
         if func is F.linear:
             x, weight = args[0], args[1]
             bias = args[2] if len(args) > 2 else kwargs.get("bias")
-            if self._usable(x, weight, bias):
+            width = x.shape[-1] if x.ndim else 0
+            matches = width > 0 and weight.ndim == 2 and width == weight.shape[1]
+            if matches and self._packable(x, x.numel() // width, weight, bias):
                 return self._linear(x, weight, bias)
         elif func is F.conv2d:
             out = self._patch_conv(args, kwargs)

@@ -69,15 +69,6 @@ def _first_step_probabilities(model: Any, collator: Any, rows: list[dict[str, An
     return torch.stack(probs)
 
 
-def _sentence_cosine(model: Any, processor: Any, sentences: list[str]) -> float:
-    """Mean cosine of the pooled text features of each sentence and its swapped version."""
-    ids = processor.encode_text(list(sentences) + [swap_directions(s) for s in sentences])
-    with torch.no_grad():
-        features = torch.nn.functional.normalize(model.get_text_features(ids).float(), dim=-1)
-    n = len(sentences)
-    return float((features[:n] * features[n:]).sum(dim=-1).mean())
-
-
 def _first_sentence_features(model: Any, processor: Any, rows: list[dict[str, Any]]) -> torch.Tensor:
     """(2, N, D) pooled text features of each first step sentence: as written, and with the words swapped."""
     sentences = [r["instructions"][0] for r in rows]
@@ -86,19 +77,29 @@ def _first_sentence_features(model: Any, processor: Any, rows: list[dict[str, An
         return model.get_text_features(ids).float().view(2, len(rows), -1)
 
 
+def _sentence_cosine(features: torch.Tensor) -> float:
+    """Mean cosine of each first step sentence's features and its swapped version's, (2, N, D) -> float."""
+    written, swapped = torch.nn.functional.normalize(features, dim=-1)
+    return float((written * swapped).sum(dim=-1).mean())
+
+
 def _is_left(rows: list[dict[str, Any]]) -> torch.Tensor:
     return torch.tensor([TURNS[r["actions"][0]] == "left" for r in rows], dtype=torch.float32)
 
 
 def text_readout(
-    model: Any, processor: Any, fit_rows: list[dict[str, Any]], rows: list[dict[str, Any]], steps: int = 500
+    fit_features: torch.Tensor,
+    fit_rows: list[dict[str, Any]],
+    features: torch.Tensor,
+    rows: list[dict[str, Any]],
+    steps: int = 500,
 ) -> dict[str, float]:
     """A logistic regression from the first step sentence's text features to its turn (module docstring).
 
-    Fitted on `fit_rows` by full-batch Adam from zero (deterministic), then read on `rows`, written and
-    swapped.
+    Fitted on `fit_rows`' features by full-batch Adam from zero (deterministic), then read on `rows`', written
+    and swapped; features as `_first_sentence_features` gives them, (2, N, D).
     """
-    fit = _first_sentence_features(model, processor, fit_rows)[0]
+    fit = fit_features[0]
     mean, std = fit.mean(dim=0), fit.std(dim=0).clamp_min(1e-6)
     x, target = (fit - mean) / std, _is_left(fit_rows)
     weight = torch.zeros(x.shape[1], requires_grad=True)
@@ -110,8 +111,7 @@ def text_readout(
         (fit_loss + 1e-3 * weight.square().sum()).backward()
         optimizer.step()
     with torch.no_grad():
-        features = (_first_sentence_features(model, processor, rows) - mean) / std
-        written, swapped = features @ weight + bias > 0
+        written, swapped = ((features - mean) / std) @ weight + bias > 0
     right = written == _is_left(rows).bool()
     return {
         "readout_accuracy": float(right.float().mean()),
@@ -144,6 +144,7 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
     if not fit_rows:
         raise SystemExit(f"{data_source} split train: no episode starts with a turn to fit the readout on")
     swapped = [{**r, "instructions": [swap_directions(s) for s in r["instructions"]]} for r in rows]
+    features = _first_sentence_features(model, processor, rows)
     written_p = _first_step_probabilities(model, collator, rows)
     swapped_p = _first_step_probabilities(model, collator, swapped)
     names = model.config.action_names
@@ -158,8 +159,8 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         "first_step_accuracy": float(right.float().mean()),
         "follows_swap": float((right & (swapped_p.argmax(-1) == other)).float().mean()),
         "probability_shift": float((written_p[index, truth] - swapped_p[index, truth]).mean()),
-        "sentence_cosine": _sentence_cosine(model, processor, [r["instructions"][0] for r in rows]),
-        **text_readout(model, processor, fit_rows, rows),
+        "sentence_cosine": _sentence_cosine(features),
+        **text_readout(_first_sentence_features(model, processor, fit_rows), fit_rows, features, rows),
     }
 
 

@@ -211,11 +211,15 @@ def test_instruction_probe_readout_follows_the_swap_only_where_the_features_hold
     import instruction_probe
 
     fit, rows = _readout_rows(40), _readout_rows(12)
-    direction = _WordFeatures(["left", "right", "table", "sofa"])
-    reads = instruction_probe.text_readout(direction, direction, fit, rows)
+    def readout(words: list[str]) -> dict:
+        tower = _WordFeatures(words)
+        features = instruction_probe._first_sentence_features  # what probe() hands the readout
+        fit_features, row_features = features(tower, tower, fit), features(tower, tower, rows)
+        return instruction_probe.text_readout(fit_features, fit, row_features, rows)
+
+    reads = readout(["left", "right", "table", "sofa"])
     assert reads == {"readout_accuracy": 1.0, "readout_follows_swap": 1.0}
-    destinations = _WordFeatures(["table", "sofa", "sink"])  # no direction word in the features
-    blind = instruction_probe.text_readout(destinations, destinations, fit, rows)
+    blind = readout(["table", "sofa", "sink"])  # no direction word in the features
     assert blind["readout_follows_swap"] == 0.0
 
 
