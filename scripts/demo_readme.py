@@ -20,6 +20,7 @@ from typing import Any
 import yaml
 
 from liam_hf.commands.demo import SPLITS
+from liam_hf.evaluation.report import CHANGE_NOTE
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO_RESULTS = REPO / "results" / "demo"
@@ -33,6 +34,7 @@ SECTION_END = "The demo lets each step see all previous actions"
 #: Issue 12's goals for the demo: wall time, and the lead over every baseline in points.
 GOAL_SECONDS, GOAL_MARGIN_POINTS = 300, 2.0
 ABLATIONS = ("instructions of another episode", "frames blanked")
+CHANGE_TABLE = "| predictor | valid_seen changes"
 
 
 def _fill(text: str) -> str:
@@ -56,6 +58,13 @@ def _margins(summary: dict[str, Any]) -> str:
         f"{'beats' if beats else 'does not beat'} every baseline on both splits; issue 12's goal of "
         f"{GOAL_MARGIN_POINTS:g} points of both on both splits is {'met' if goal else 'not met'}."
     )
+
+
+def _changes(markdown: str) -> list[str]:
+    """The note and table of accuracy at changes / continuations, where the run's results.md has them."""
+    if CHANGE_TABLE not in markdown:  # results of a run from before that table
+        return []
+    return [_fill(_table(markdown, CHANGE_NOTE)), _table(markdown, CHANGE_TABLE)]
 
 
 def _ablations(results: dict[str, Any]) -> str:
@@ -161,6 +170,7 @@ def render_section(demo_results: Path = DEMO_RESULTS) -> str:
         _fill(setup),
         _table(markdown, "| predictor"),
         _fill(_margins(summary) + " " + _ablations(results)),
+        *_changes(markdown),
         *_seeds(demo_results),
         _table(markdown, "Matching accuracy"),
         _table(markdown, "| model | I2A"),

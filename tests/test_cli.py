@@ -167,6 +167,9 @@ def test_train_evaluate_predict_push_through_the_cli(synth, tmp_path, capsys, mo
     for split in ("valid_seen", "valid_unseen"):
         assert set(results[split]) >= {"accuracy", "macro_f1", "per_class", "baselines"}
         assert set(results[split]["baselines"]) == {"previous_action", "last_3_actions", "last_5_actions"}
+        r = results[split]
+        assert r["change_steps"] + r["continuation_steps"] == r["num_steps"]
+        assert r["baselines"]["last_3_actions"]["change_steps"] == r["change_steps"]
         assert (ev / f"confusion_{split}.png").exists()
     shown = capsys.readouterr()
     # progress_bar is on by default, and draws only on a terminal: captured stderr holds no bar

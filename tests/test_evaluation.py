@@ -9,7 +9,14 @@ import pytest
 from liam_hf.processing.processing_liam import ACTION_TO_ID
 
 from liam_hf.evaluation.baselines import HistoryBaseline
-from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
+from liam_hf.evaluation.evaluate import baseline_metrics
+from liam_hf.evaluation.metrics import (
+    action_metrics,
+    change_accuracies,
+    change_steps,
+    confusion_matrix,
+    save_confusion_matrix,
+)
 from liam_hf.evaluation.report import results_table, write_results
 
 MOVE, LEFT, RIGHT, PICK, STOP = (
@@ -104,6 +111,46 @@ def test_results_json_and_table(tmp_path):
     assert "| valid_seen | 12.50 | - |" in results_table(
         {"valid_seen": {"matching": {"i2a_accuracy": 0.125}}}
     )
+
+
+def test_changes_of_action_are_each_episodes_first_step_and_every_new_action():
+    episodes = [[MOVE, MOVE, LEFT, LEFT, STOP], [PICK], [MOVE, MOVE]]
+    assert change_steps(episodes).tolist() == [True, False, True, False, True, True, True, False]
+    assert change_steps([[], [MOVE]]).tolist() == [True]
+    truth = [a for e in episodes for a in e]
+    repeat = [MOVE, MOVE, MOVE, LEFT, LEFT, MOVE, MOVE, MOVE]  # the previous action, MOVE at a start
+    m = change_accuracies(truth, repeat, change_steps(episodes))
+    # right on every continuation; at the changes, only where an episode starts with MOVE (2 of 5)
+    assert m == {"change_accuracy": 2 / 5, "continuation_accuracy": 1.0, "change_steps": 5,
+                 "continuation_steps": 3}  # fmt: skip
+    assert change_accuracies([MOVE], [LEFT], [True])["continuation_accuracy"] is None
+    with pytest.raises(ValueError, match="differ in length: 2, 2, 1"):
+        change_accuracies([MOVE, MOVE], [MOVE, MOVE], [True])
+
+
+def test_baselines_report_accuracy_at_changes_and_continuations():
+    train = [["MoveAhead_25", "MoveAhead_25", "MoveAhead_25", "<<stop>>"]] * 3
+    test = [["MoveAhead_25", "MoveAhead_25", "RotateLeft_90", "MoveAhead_25", "<<stop>>"]]
+    m = baseline_metrics([HistoryBaseline(1).fit(train)], test)["previous_action"]
+    # the bigram always says MoveAhead (after RotateLeft, unseen in train, by backing off): wrong at the turn
+    # and the stop, the changes at steps 2 and 4; right at the changes at steps 0 and 3 and the continuation
+    assert m["accuracy"] == pytest.approx(3 / 5)
+    assert (m["change_steps"], m["continuation_steps"]) == (4, 1)
+    assert m["change_accuracy"] == pytest.approx(2 / 4) and m["continuation_accuracy"] == 1.0
+    m3 = baseline_metrics([HistoryBaseline(1).fit(train)], test, max_frames=2)["previous_action"]
+    assert (m3["change_steps"], m3["continuation_steps"], m3["accuracy"]) == (1, 1, 1.0)
+
+
+def test_results_table_adds_changes_and_continuations_when_reported():
+    m = action_metrics([MOVE, LEFT, STOP], [MOVE, LEFT, MOVE])
+    m.update(change_accuracies([MOVE, LEFT, STOP], [MOVE, LEFT, MOVE], [True, True, True]))
+    m["baselines"] = {"previous_action": {"accuracy": 0.5, "macro_f1": 0.25, "change_accuracy": 0.25,
+                                          "continuation_accuracy": None}}  # fmt: skip
+    table = results_table({"valid_seen": m})
+    assert "| predictor | valid_seen changes | valid_seen continuations |" in table
+    assert "| LIAM | 66.67 | - |" in table and "| previous_action | 25.00 | - |" in table
+    del m["change_accuracy"]
+    assert "changes" not in results_table({"valid_seen": m})
 
 
 def test_metrics_match_numpy_reference():

@@ -126,6 +126,22 @@ def test_demo_readme_renders_the_seed_table_only_where_demo_seeds_ran(tmp_path) 
     assert table == "| seed | table |"
 
 
+def test_demo_readme_renders_the_changes_table_only_where_the_run_has_it() -> None:
+    import demo_readme
+
+    from liam_hf.evaluation.metrics import action_metrics, change_accuracies
+    from liam_hf.evaluation.report import results_table
+
+    truth, pred = [0, 0, 1], [0, 1, 1]
+    m = action_metrics(truth, pred)
+    m["baselines"] = {}
+    assert demo_readme._changes(results_table({"valid_seen": m, "valid_unseen": m})) == []
+    m.update(change_accuracies(truth, pred, [True, False, True]))
+    note, table = demo_readme._changes(results_table({"valid_seen": m, "valid_unseen": m}))
+    assert note.startswith("Accuracy (%) at the expert's changes of action") and "\n\n" not in note
+    assert table.splitlines()[2] == "| LIAM | 100.00 | 0.00 | 100.00 | 0.00 |"
+
+
 def test_demo_seeds_hides_the_libraries_bars_as_liam_does(monkeypatch, tmp_path) -> None:
     import demo_seeds
 

@@ -26,7 +26,13 @@ from liam_hf.data.errors import DataError
 from liam_hf.data.rows import frame_counts, load_rows, require_frames
 from liam_hf.evaluation.baselines import HistoryBaseline
 from liam_hf.evaluation.config import EvalConfig, PredictConfig
-from liam_hf.evaluation.metrics import action_metrics, confusion_matrix, save_confusion_matrix
+from liam_hf.evaluation.metrics import (
+    action_metrics,
+    change_accuracies,
+    change_steps,
+    confusion_matrix,
+    save_confusion_matrix,
+)
 from liam_hf.evaluation.predictions import episode_records, predictions_path, write_predictions
 from liam_hf.evaluation.report import results_table, write_results
 from liam_hf.loading import CheckpointError, load_model
@@ -109,20 +115,36 @@ def fit_baselines(train_actions: list[list[str]], orders: list[int]) -> list[His
     return [HistoryBaseline(k).fit(train_actions) for k in orders]
 
 
+def episode_action_ids(actions: list[list[str]], max_frames: int | None = None) -> list[list[int]]:
+    """The action ids of each episode, cut to its first `max_frames` steps (the steps that are scored)."""
+    return [[action_id(a) for a in (seq[:max_frames] if max_frames else seq)] for seq in actions]
+
+
 def baseline_metrics(
     baselines: list[HistoryBaseline], actions: list[list[str]], max_frames: int | None = None
 ) -> dict[str, dict[str, float]]:
-    """Accuracy / macro-F1 of each baseline on the (capped) action sequences of a split."""
+    """Accuracy / macro-F1, and accuracy at changes / continuations, of each baseline on a split's actions."""
+    episodes = episode_action_ids(actions, max_frames)
+    truth = [a for ids in episodes for a in ids]
+    changes = change_steps(episodes)
     out = {}
     for b in baselines:
-        truth, pred = [], []
-        for seq in actions:
-            ids = [action_id(a) for a in (seq[:max_frames] if max_frames else seq)]
-            truth += ids
-            pred += b.predict(ids)
+        pred = [a for ids in episodes for a in b.predict(ids)]
         m = action_metrics(truth, pred)
         out[b.name] = {"accuracy": m["accuracy"], "macro_f1": m["macro_f1"]}
+        out[b.name].update(change_accuracies(truth, pred, changes))
     return out
+
+
+def _model_change_accuracies(
+    y_true: np.ndarray, y_pred: np.ndarray, actions: list[list[str]], max_frames: int | None
+) -> dict[str, Any]:
+    """`change_accuracies` of the model's teacher-forced predictions (steps in the rows' order)."""
+    episodes = episode_action_ids(actions, max_frames)
+    truth = np.asarray([a for ids in episodes for a in ids], dtype=np.int64)
+    if not np.array_equal(truth, y_true):  # the collator scored other steps than the rows' actions
+        raise RuntimeError("teacher-forced labels differ from the rows' action sequences")
+    return change_accuracies(y_true, y_pred, change_steps(episodes))
 
 
 def _shuffled(n: int, seed: int) -> list[int]:
@@ -283,6 +305,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             features=text_features_for(model, processor, rows),
         )
         m = action_metrics(y_true, y_pred)
+        m.update(_model_change_accuracies(y_true, y_pred, list(rows["actions"]), cfg.max_frames))
         if records is not None:
             m["predictions_file"] = _save_predictions(cfg, split, records, classes)
         m["baselines"] = baseline_metrics(baselines, list(rows["actions"]), cfg.max_frames)

@@ -3,6 +3,11 @@
 Inputs are flat sequences of action ids of the steps that count (padding already removed). Macro-F1 is the
 mean per-class F1 over the 13 real classes (12 actions and `<<stop>>`) that occur in the ground truth or in
 the predictions; a class absent from both is left out rather than counted as 0 or 1.
+
+Accuracy is also split at the expert's changes of action (`change_accuracies`): a step whose true action
+differs from the episode's previous one, or its first step, is a change; every other step continues what the
+expert was doing. Copying the previous action is right on every continuation and wrong at every change, and a
+policy run in closed loop must get the changes right (where to turn, when to stop walking, when to pick up).
 """
 
 from __future__ import annotations
@@ -68,6 +73,35 @@ def action_metrics(y_true: Sequence[int], y_pred: Sequence[int]) -> dict:
         "per_class": per_class,
         "num_steps": total,
         "classes_averaged": int(present.sum()),
+    }
+
+
+def change_steps(episodes: Sequence[Sequence[int]]) -> np.ndarray:
+    """Bool over the concatenated steps of `episodes` (action ids): True at the expert's changes of action.
+
+    A change is a step whose action differs from the episode's previous one, and every episode's first step
+    (there is nothing to continue).
+    """
+    flags = [np.concatenate([[True], ids[1:] != ids[:-1]]) for ids in map(np.asarray, episodes) if ids.size]
+    return np.concatenate(flags) if flags else np.zeros(0, dtype=bool)
+
+
+def change_accuracies(y_true: Sequence[int], y_pred: Sequence[int], changes: Sequence[bool]) -> dict:
+    """Accuracy at the changes of action and at the continuations, with the number of steps of each.
+
+    Keys change_accuracy, continuation_accuracy (None where there is no such step), change_steps and
+    continuation_steps; `changes` marks the steps of `y_true` that are changes of action (`change_steps`).
+    """
+    t, p = _as_ids(y_true, "y_true"), _as_ids(y_pred, "y_pred")
+    c = np.asarray(changes, dtype=bool).reshape(-1)
+    if not t.shape == p.shape == c.shape:
+        raise ValueError(f"y_true, y_pred and changes differ in length: {t.size}, {p.size}, {c.size}")
+    right = t == p
+    return {
+        "change_accuracy": float(right[c].mean()) if c.any() else None,
+        "continuation_accuracy": float(right[~c].mean()) if (~c).any() else None,
+        "change_steps": int(c.sum()),
+        "continuation_steps": int((~c).sum()),
     }
 
 

@@ -1,8 +1,10 @@
 """results.json and the Markdown results table (model beside its action-history baselines).
 
-results.json: {split: {"accuracy", "macro_f1", "per_class", "num_steps", "baselines": {name: {"accuracy",
-"macro_f1"}}, optionally "matching": {"i2a_accuracy", "t2i_accuracy", ...}}}. Numbers are fractions; the table
-shows percentages. Macro-F1 is over the real classes that occur (docs/design.md 5.3), said in the table.
+results.json: {split: {"accuracy", "macro_f1", "per_class", "num_steps", "change_accuracy",
+"continuation_accuracy", "change_steps", "continuation_steps", "baselines": {name: {"accuracy", "macro_f1",
+"change_accuracy", ...}}, optionally "matching": {"i2a_accuracy", "t2i_accuracy", ...}}}. Numbers are
+fractions; the tables show percentages. Macro-F1 is over the real classes that occur (docs/design.md 5.3),
+said in the table.
 """
 
 from __future__ import annotations
@@ -17,8 +19,32 @@ F1_NOTE = (
 )
 
 
+CHANGE_NOTE = (
+    "Accuracy (%) at the expert's changes of action (steps whose action differs from the previous one, and "
+    "each episode's first) and on its continuations (every other step), teacher-forced: copying the previous "
+    "action is right on every continuation and wrong at every change."
+)
+
+
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}"
+
+
+def change_table(results: dict[str, Any], model_name: str = "LIAM") -> list[str]:
+    """The lines of the changes / continuations table (model, then baselines); none without those figures."""
+    splits = [s for s in results if isinstance(results[s], dict) and "change_accuracy" in results[s]]
+    if not splits:
+        return []
+    names = [model_name] + list(results[splits[0]].get("baselines", {}))
+    header = "| predictor | " + " | ".join(f"{s} changes | {s} continuations" for s in splits) + " |"
+    lines = [CHANGE_NOTE, "", header, "|---|" + "---:|---:|" * len(splits)]
+    for name in names:
+        cells = []
+        for s in splits:
+            r = results[s] if name == model_name else results[s].get("baselines", {}).get(name, {})
+            cells += [_pct(r.get("change_accuracy")), _pct(r.get("continuation_accuracy"))]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def results_table(results: dict[str, Any], model_name: str = "LIAM") -> str:
@@ -42,6 +68,9 @@ def results_table(results: dict[str, Any], model_name: str = "LIAM") -> str:
                 cells += [_pct(r.get("accuracy")), _pct(r.get("macro_f1"))]
             label = f"{model_name}, {name}" if name in ablations else name
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    changes = change_table(results, model_name)
+    if changes:
+        lines += ["", *changes]
     matching = {s: r["matching"] for s, r in results.items() if isinstance(r, dict) and "matching" in r}
     if matching:
         if lines:
