@@ -21,8 +21,8 @@ F1_NOTE = (
 
 CHANGE_NOTE = (
     "Accuracy (%) at the expert's changes of action (steps whose action differs from the previous one, and "
-    "each episode's first) and on its continuations (every other step), teacher-forced: copying the previous "
-    "action is right on every continuation and wrong at every change."
+    "each episode's first) and on its continuations (every other step), teacher-forced: a policy that "
+    "repeats its previous action is right on every continuation and wrong at every change."
 )
 
 
