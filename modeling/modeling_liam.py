@@ -172,6 +172,52 @@ def _pooled_image(output: Any) -> torch.Tensor:
     return output
 
 
+def reads_class_token_only(visual: nn.Module) -> bool:
+    """Whether `visual` is an open_clip ViT whose pooled output reads only the class token's row.
+
+    True for the plain `VisionTransformer` with class-token pooling (`pool_type` "tok", no attentional pooler,
+    no token outputs, no gradient checkpointing) whose last block is a self-attention
+    `ResidualAttentionBlock`: then only the class token's row of the last block is needed
+    (`class_token_image_features`). Other towers (ResNets, timm models, ...) give False.
+    """
+    try:
+        from open_clip.transformer import Attention, ResidualAttentionBlock, VisionTransformer
+    except ImportError:
+        return False
+    if type(visual) is not VisionTransformer:
+        return False
+    if visual.attn_pool is not None or visual.pool_type != "tok" or visual.output_tokens:
+        return False
+    if visual.transformer.grad_checkpointing or not len(visual.transformer.resblocks):
+        return False
+    last = visual.transformer.resblocks[-1]
+    return (
+        type(last) is ResidualAttentionBlock
+        and type(last.attn) is Attention
+        and not hasattr(last, "ln_1_kv")
+        and all(hasattr(visual, name) for name in ("_embeds", "_pool"))
+    )
+
+
+def class_token_image_features(visual: nn.Module, pixel_values: torch.Tensor) -> torch.Tensor:
+    """`visual(pixel_values)` of a ViT for which `reads_class_token_only`, computing less.
+
+    Every block but the last runs on all tokens; the last one attends from the class token only (its keys
+    and values are still every token's), so its query and output projections and its MLP run on one row per
+    image instead of every token's (50 for ViT-B-32 at 224 px: about 7% of the tower's FLOPs). Equal to the
+    full tower up to float rounding, gradients included.
+    """
+    x = visual._embeds(pixel_values)
+    *blocks, last = visual.transformer.resblocks
+    for block in blocks:
+        x = block(x)
+    tokens = last.ln_1(x)
+    cls = x[:, :1] + last.ls_1(last.attn(tokens[:, :1], k_x=tokens, v_x=tokens))
+    cls = cls + last.ls_2(last.mlp(last.ln_2(cls)))
+    pooled, _ = visual._pool(cls)
+    return pooled @ visual.proj if visual.proj is not None else pooled
+
+
 def text_tower_reads_end_token(clip: nn.Module) -> bool:
     """Whether the text tower is causal and pooled at the end token.
 
@@ -860,6 +906,9 @@ class LiamPreTrainedModel(PreTrainedModel):
             )
         pixel_values = pixel_values.to(self.dtype)  # inputs follow the model's dtype (bf16 models, ...)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
+            visual = getattr(self.clip, "visual", None)
+            if visual is not None and reads_class_token_only(visual):
+                return class_token_image_features(visual, pixel_values)
             return _pooled_image(self.clip.encode_image(pixel_values))
 
     def encode_frames(

@@ -20,8 +20,10 @@ from liam_hf.modeling.modeling_liam import (
     TOKEN_LANGUAGE,
     TOKEN_MAP,
     LiamForActionPrediction,
+    LiamForContrastivePretraining,
     build_open_clip_model,
     liam_attention_mask,
+    reads_class_token_only,
 )
 from liam_hf.processing.processing_liam import LiamProcessor
 
@@ -577,3 +579,35 @@ def test_liam_linear_equals_nn_linear_on_few_rows_and_is_nn_linear_when_training
     x = torch.randn(1, 3, 48, requires_grad=True)
     assert torch.equal(fast(x), plain(x))  # a gradient to compute: nn.Linear's own kernel
     assert list(fast.state_dict()) == ["weight", "bias"]
+
+
+@pytest.mark.parametrize(
+    "vision_cfg, fast",
+    [
+        ({"image_size": 32, "layers": 2, "width": 64, "patch_size": 8}, True),  # 17 tokens, 2 blocks
+        ({"image_size": 32, "layers": 1, "width": 64, "patch_size": 16}, True),  # the last block is the first
+        ({"image_size": 32, "layers": 2, "width": 64, "patch_size": 8, "pool_type": "avg"}, False),
+        ({"image_size": 64, "layers": [1, 1, 1, 1], "width": 16}, False),  # a ModifiedResNet
+    ],
+)
+def test_image_features_take_the_class_token_row_of_the_last_block_where_pooling_reads_only_it(
+    vision_cfg, fast
+):
+    clip_config = {**copy.deepcopy(TINY_CLIP_CONFIG), "vision_cfg": vision_cfg}
+    torch.manual_seed(0)
+    model = LiamForContrastivePretraining(tiny_liam_config(clip_model_config=clip_config))
+    assert reads_class_token_only(model.clip.visual) is fast
+    size = vision_cfg["image_size"]
+    pixels = torch.randn(3, 3, size, size)
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model.get_image_features(pixels), model.clip.encode_image(pixels))
+    model.train()  # the pre-training stages train the tower through the same call: equal gradients
+    params = list(model.clip.visual.parameters())
+    grads = torch.autograd.grad(model.get_image_features(pixels).square().sum(), params, allow_unused=True)
+    expected = torch.autograd.grad(model.clip.encode_image(pixels).square().sum(), params, allow_unused=True)
+    for got, want in zip(grads, expected, strict=True):
+        if want is None:
+            assert got is None
+        else:
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
