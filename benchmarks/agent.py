@@ -8,9 +8,10 @@
 * `e2e_peak_fraction`: the whole decision as `LiamAgent.act` runs it (a raw 300 x 300 frame and a map in,
   action out: preprocessing, the CLIP image tower at batch 1, the fusion step) against the image tower's
   FLOP count over the fp32 matmul peak measured in the same run (1.0 = the decision costs no more than the
-  tower at peak). The agent's default encodes the frame on prepacked oneDNN weights
-  (`liam_hf.packed_linear`); `e2e_peak_fraction_plain_tower` is the same decision with
-  `pack_image_tower=False`, interleaved in the same loop.
+  tower at peak). The FLOPs are those `get_image_features` executes: since 62cd601 its last block runs from
+  the class token only (8.15 GFLOP instead of the full tower's 8.73 for ViT-B-32). The agent's default
+  encodes the frame on prepacked oneDNN weights (`liam_hf.packed_linear`); `e2e_peak_fraction_plain_tower`
+  is the same decision with `pack_image_tower=False`, interleaved in the same loop.
 """
 
 from __future__ import annotations
