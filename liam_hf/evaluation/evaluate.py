@@ -122,7 +122,7 @@ def episode_action_ids(actions: list[list[str]], max_frames: int | None = None) 
 
 def baseline_metrics(
     baselines: list[HistoryBaseline], actions: list[list[str]], max_frames: int | None = None
-) -> dict[str, dict[str, float]]:
+) -> dict[str, dict[str, Any]]:
     """Accuracy / macro-F1, and accuracy at changes / continuations, of each baseline on a split's actions."""
     episodes = episode_action_ids(actions, max_frames)
     truth = [a for ids in episodes for a in ids]
