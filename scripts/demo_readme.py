@@ -116,7 +116,8 @@ def _seeds(demo_results: Path) -> list[str]:
         f"The end-to-end stage retrained from this run's triple checkpoint with training seeds "
         f"{', '.join(per_seed)} (`python scripts/demo_seeds.py --demo_out demo_out --seeds "
         f"{' '.join(per_seed)}`; accuracy / macro-F1, the margin over the best baseline in brackets). "
-        f"{sum(lead)} of the {len(lead)} seeds lead the best baseline's accuracy on both splits:"
+        f"{sum(lead)} of the {len(lead)} seeds {'leads' if sum(lead) == 1 else 'lead'} the best baseline's "
+        "accuracy on both splits:"
     )
     return [_fill(text), (demo_results / "seeds.md").read_text().strip()]
 

@@ -122,7 +122,7 @@ def test_demo_readme_renders_the_seed_table_only_where_demo_seeds_ran(tmp_path) 
     (tmp_path / "seeds.json").write_text(json.dumps(seeds))
     (tmp_path / "seeds.md").write_text("| seed | table |\n")
     text, table = demo_readme._seeds(tmp_path)
-    assert "--seeds 0 1`" in text and "1 of the 2 seeds lead" in text.replace("\n", " ")
+    assert "--seeds 0 1`" in text and "1 of the 2 seeds leads the best" in text.replace("\n", " ")
     assert table == "| seed | table |"
 
 
