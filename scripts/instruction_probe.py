@@ -140,11 +140,13 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         max_frames=1,
         with_labels=False,
     )
-    fit_rows = turn_episodes(load_rows(data_source, "train", annotations="first"))
+    train = rows if split == "train" else None  # the readout is fitted on the train split's episodes
+    fit_rows = train or turn_episodes(load_rows(data_source, "train", annotations="first"))
     if not fit_rows:
         raise SystemExit(f"{data_source} split train: no episode starts with a turn to fit the readout on")
     swapped = [{**r, "instructions": [swap_directions(s) for s in r["instructions"]]} for r in rows]
     features = _first_sentence_features(model, processor, rows)
+    fit_features = features if fit_rows is rows else _first_sentence_features(model, processor, fit_rows)
     written_p = _first_step_probabilities(model, collator, rows)
     swapped_p = _first_step_probabilities(model, collator, swapped)
     names = model.config.action_names
@@ -160,7 +162,7 @@ def probe(model_path: str, data_source: str, split: str) -> dict[str, Any]:
         "follows_swap": float((right & (swapped_p.argmax(-1) == other)).float().mean()),
         "probability_shift": float((written_p[index, truth] - swapped_p[index, truth]).mean()),
         "sentence_cosine": _sentence_cosine(features),
-        **text_readout(_first_sentence_features(model, processor, fit_rows), fit_rows, features, rows),
+        **text_readout(fit_features, fit_rows, features, rows),
     }
 
 
