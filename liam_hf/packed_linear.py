@@ -76,9 +76,7 @@ class PackedLinears(TorchFunctionMode):
     def __deepcopy__(self, memo: dict) -> PackedLinears:
         return PackedLinears(self.min_rows, self.max_rows)
 
-    def _packable(
-        self, x: torch.Tensor, rows: int, weight: torch.Tensor, bias: torch.Tensor | None
-    ) -> bool:
+    def _packable(self, x: torch.Tensor, rows: int, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
         """Whether `rows` rows of `x` times the 2-D `weight` take the packed kernel (module docstring).
 
         An inference tensor (made under `torch.inference_mode`) keeps no version counter, so its weight is

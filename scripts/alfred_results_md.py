@@ -131,6 +131,7 @@ def rare_table(results: dict[str, Any]) -> list[str]:
 
 def comparable_pairs(before: str, after: str, notes: dict[str, Any]) -> list[tuple[str, str]]:
     """(before, after) model names of seed 0 of the two rows trained for the same number of steps."""
+
     def by_steps(row: str) -> dict[int, str]:
         names = [n for n in ordered(notes) if row_of(n) == row and SEED_SEPARATOR not in n]
         return {notes[n]["max_steps"]: n for n in names}
@@ -227,8 +228,10 @@ def _outscored_by(row: str, results: dict[str, Any], notes: dict[str, Any]) -> s
         if other == row:
             continue
         for mine, theirs in comparable_pairs(row, other, notes):
-            if mine in unseen and theirs in unseen and all(
-                unseen[theirs][k] > unseen[mine][k] for k in ("accuracy", "macro_f1")
+            if (
+                mine in unseen
+                and theirs in unseen
+                and all(unseen[theirs][k] > unseen[mine][k] for k in ("accuracy", "macro_f1"))
             ):
                 return theirs
     return None

@@ -133,7 +133,7 @@ def _probe(demo_results: Path) -> list[str]:
         f"demo_out/train --data_source demo_out/data --split {split} --json "
         f"demo_out/results/{PROBE_FILE}`: of the {probe['episodes']} {split} episodes whose first action is "
         f"a turn that their first step sentence names, the model's first action is right in "
-        f"{100 * probe['first_step_accuracy']:.1f}%, and with \"left\" and \"right\" swapped in every "
+        f'{100 * probe["first_step_accuracy"]:.1f}%, and with "left" and "right" swapped in every '
         f"sentence it turns the other way in {100 * follows:.1f}%: it "
         f"{'follows' if follows >= 0.5 else 'does not follow'} the instruction's turn words. Its text tower "
         f"gives a first step sentence and its swapped twin features of cosine {probe['sentence_cosine']:.3f}"
@@ -147,7 +147,7 @@ def _probe(demo_results: Path) -> list[str]:
         )
         if readout > follows:
             text += ": the direction reaches the fusion model, which has not learned to use it"
-    text += " (`benchmarks/BENCHMARKS.md`, \"What the demo model reads of its instruction\")."
+    text += ' (`benchmarks/BENCHMARKS.md`, "What the demo model reads of its instruction").'
     return [_fill(text)]
 
 

@@ -324,7 +324,6 @@ def test_evaluate_an_image_model_on_frameless_data_fails_before_work(tmp_path, c
     assert not (tmp_path / "eval").exists()  # refused before any computation
 
 
-
 def test_library_bars_follow_the_progress_bar_option(monkeypatch):
     import io
 

@@ -57,9 +57,9 @@ def test_evaluation_is_the_identity_and_edge_rates_match_torch(p):
 def test_training_attention_path_equals_sdpa_when_nothing_is_dropped(monkeypatch):
     """With attention dropout on, CPU training runs the explicit softmax: without the mask it equals SDPA."""
     torch.manual_seed(0)
-    model = LiamForActionPrediction(tiny_liam_config(
-        dropout=0.0, adapter_dropout=0.0, attention_dropout=0.2, initializer_range=0.2
-    ))
+    model = LiamForActionPrediction(
+        tiny_liam_config(dropout=0.0, adapter_dropout=0.0, attention_dropout=0.2, initializer_range=0.2)
+    )
     ep = episode(batch=2, steps=5)
     with torch.no_grad():
         expected = model.eval()(**ep).action_logits  # SDPA

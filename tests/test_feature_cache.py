@@ -313,8 +313,12 @@ def _cache_rows_of(lengths: list[int], dim: int, seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     return [
         {
-            "task_id": f"t{seed}-{i}", "trial": f"trial{seed}-{i}", "split": "train", "annotation_index": 0,
-            "content": "x", "text_embeds": rng.random((2 + i % 3, dim), dtype=np.float32),
+            "task_id": f"t{seed}-{i}",
+            "trial": f"trial{seed}-{i}",
+            "split": "train",
+            "annotation_index": 0,
+            "content": "x",
+            "text_embeds": rng.random((2 + i % 3, dim), dtype=np.float32),
             "image_embeds": rng.random((n, dim), dtype=np.float32),
         }  # fmt: skip
         for i, n in enumerate(lengths)

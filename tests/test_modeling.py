@@ -487,8 +487,10 @@ def test_weights_of_another_architecture_are_a_clear_error(tmp_path):
     torch.save(_tiny_clip_weights(width=64), path)
     with pytest.raises(
         ValueError,
-        match=r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs "
-            r"model \(77, 32\)",
+        match=(
+            r"other\.pt do not fit .*shape mismatches.*positional_embedding: checkpoint \(77, 64\) vs "
+            r"model \(77, 32\)"
+        ),
     ):
         LiamForActionPrediction.from_open_clip(
             "tiny",

@@ -211,6 +211,7 @@ def test_the_demo_runs_its_matching_accuracies_in_its_own_precision(monkeypatch,
     monkeypatch.setattr(trainer, "build_model", lambda cfg: (fake_model, None))
     monkeypatch.setattr(trainer, "train", lambda cfg: tmp_path / cfg.stage)
     monkeypatch.setattr(LiamForContrastivePretraining, "from_pretrained", lambda path: fake_model)
+
     def matching(*args: object, mixed_precision: str = "auto") -> dict:
         asked.append(mixed_precision)
         return {}

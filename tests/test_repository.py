@@ -88,3 +88,15 @@ def test_ruff_check_is_clean():
         text=True,
     )
     assert proc.returncode == 0, f"ruff check found problems:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"
+
+
+@pytest.mark.skipif(not HAS_RUFF, reason="ruff is not installed (pip install -e .[dev])")
+def test_ruff_format_is_clean():
+    """Every Python file is as `ruff format` writes it (Markdown excluded in pyproject.toml)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "ruff", "format", "--check", "--no-cache", str(REPO)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, f"ruff format would change:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"

@@ -37,8 +37,14 @@ def test_exactly_the_rows_with_a_map_take_the_shorter_cpu_recipe() -> None:
 def test_train_config_applies_the_rows_recipe_and_the_step_override() -> None:
     def args(**kw: object) -> argparse.Namespace:
         base = dict(
-            recipe="cpu", data_source="/data", out="/runs", tag=None, num_epochs=None, max_steps=None,
-            pretrained=None, max_episodes=None,
+            recipe="cpu",
+            data_source="/data",
+            out="/runs",
+            tag=None,
+            num_epochs=None,
+            max_steps=None,
+            pretrained=None,
+            max_episodes=None,
         )
         return argparse.Namespace(**{**base, **kw})
 
@@ -227,6 +233,7 @@ def test_instruction_probe_readout_follows_the_swap_only_where_the_features_hold
     import instruction_probe
 
     fit, rows = _readout_rows(40), _readout_rows(12)
+
     def readout(words: list[str]) -> dict:
         tower = _WordFeatures(words)
         features = instruction_probe._first_sentence_features  # what probe() hands the readout

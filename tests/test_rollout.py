@@ -255,6 +255,7 @@ def tiny_liam():
 def test_liam_policy_batched_equals_one_episode_at_a_time(tiny_liam):
     model, processor = tiny_liam
     trials = make_trials(4)
+
     def env() -> LineEnv:
         return LineEnv(max_steps=8)
 
@@ -267,6 +268,7 @@ def test_liam_policy_batched_equals_one_episode_at_a_time(tiny_liam):
 def test_obstruction_evasion_changes_nothing_while_every_frame_changes(tiny_liam):
     model, processor = tiny_liam
     trials = make_trials(4)
+
     def env() -> LineEnv:
         return LineEnv(max_steps=8)  # a new frame after every step
 

@@ -353,7 +353,12 @@ def test_loading_a_model_folder_runs_none_of_its_code_and_never_prompts(tmp_path
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     run = subprocess.run(
         [sys.executable, "-c", script, str(folder)],
-        capture_output=True, text=True, stdin=subprocess.DEVNULL, env=env, timeout=300, check=False,
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        timeout=300,
+        check=False,
     )
     assert run.returncode == 0, run.stderr
     assert "loaded" in run.stdout

@@ -310,9 +310,7 @@ class _Episode:
         self.goal, self.steps_text = goal, steps
         self.keys = env.observation_keys
         self.map = (
-            EpisodeMap(geometry, env.map_object_classes, env.map_resolution)
-            if OBS_MAP in self.keys
-            else None
+            EpisodeMap(geometry, env.map_object_classes, env.map_resolution) if OBS_MAP in self.keys else None
         )
         self.max_steps, self.max_failures = env.max_steps, env.max_failures
         self.failures = self.steps = self.path_length = 0

@@ -131,11 +131,11 @@ def rollout_episode(
     ep.actions, ep.objects = actions, list(record.get("objects") or [None] * len(actions))
     ep.key = f"{ep.key}__{record.get('policy', 'policy')}".replace("/", "_")
     ep.failures, ep.source = failures, "rollout"
+    met, total = record.get("goal_conditions_met", 0), record.get("goal_conditions_total", 0)
     ep.extra = {
         "policy": record.get("policy", "?"),
         "success": "yes" if record.get("success") else "no",
-        "goal conditions": f"{record.get('goal_conditions_met', 0)} / "
-            f"{record.get('goal_conditions_total', 0)}",
+        "goal conditions": f"{met} / {total}",
         "failed actions": len(failures),
         "end": record.get("end", "?"),
         "expert steps": record.get("expert_length", "?"),
