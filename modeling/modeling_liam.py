@@ -524,6 +524,13 @@ class LiamCache:
         return self.get_seq_length()
 
 
+def mask_bias(attention_mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A boolean attention mask as an additive one: 0 where attended, -inf elsewhere (same shape)."""
+    return torch.zeros(attention_mask.shape, dtype=dtype, device=attention_mask.device).masked_fill_(
+        ~attention_mask, float("-inf")
+    )
+
+
 class LiamAttention(nn.Module):
     """Multi-head self-attention over the new tokens against cached + new keys/values."""
 
@@ -565,8 +572,10 @@ class LiamAttention(nn.Module):
         weights = None
         # training on CPU with attention dropout: SDPA would take its math path with torch's slower mask
         if eager or (drop > 0 and query.device.type == "cpu"):
-            scores = (query / math.sqrt(self.head_dim)) @ key.transpose(-1, -2)  # scale T x d, not T x T
-            scores = scores.masked_fill(~attention_mask.unsqueeze(1), float("-inf"))
+            # scale T x d, not T x T; the mask added in place: no masked copy of the scores or of their grad
+            scores = ((query / math.sqrt(self.head_dim)) @ key.transpose(-1, -2)).add_(
+                mask_bias(attention_mask, query.dtype).unsqueeze(1)
+            )
             probs = torch.softmax(scores.float(), dim=-1).to(query.dtype)
             weights = probs if eager else None
             out = dropout(probs, drop, self.training) @ value
