@@ -87,6 +87,29 @@ def test_options_override_the_config_file(tmp_path):
     assert cfg.splits == ["valid_seen"] and cfg.batch_size == 3
 
 
+def test_the_larger_demo_config_scales_the_demo_and_nothing_else():
+    """configs/demo_large.yaml: 4x the trials and floor plans, 3x the steps of each stage, else demo.yaml."""
+    from liam_hf.commands.configs import DemoConfig
+
+    def demo(name: str) -> DemoConfig:
+        cfg = config_from_args(build_parser().parse_args(["demo", "--config", str(REPO / "configs" / name)]))
+        assert isinstance(cfg, DemoConfig)
+        return cfg
+
+    small, large = dataclasses.asdict(demo("demo.yaml")), dataclasses.asdict(demo("demo_large.yaml"))
+    scaled = {
+        "num_train": 4,
+        "num_floor_plans": 4,
+        "image_action_steps": 3,
+        "triple_steps": 3,
+        "train_steps": 3,
+    }
+    assert {k: large[k] / small[k] for k in scaled} == scaled
+    assert {k: v for k, v in large.items() if k not in scaled and k != "out"} == {
+        k: v for k, v in small.items() if k not in scaled and k != "out"
+    }
+
+
 def test_bad_config_exits_before_running(tmp_path, capsys):
     cfg_file = tmp_path / "bad.yaml"
     cfg_file.write_text("batch_size: 4\nlearning_rat: 0.01\n")
