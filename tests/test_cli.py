@@ -105,9 +105,8 @@ def test_the_larger_demo_config_scales_the_demo_and_nothing_else():
         "train_steps": 3,
     }
     assert {k: large[k] / small[k] for k in scaled} == scaled
-    assert {k: v for k, v in large.items() if k not in scaled and k != "out"} == {
-        k: v for k, v in small.items() if k not in scaled and k != "out"
-    }
+    unchanged = set(small) - set(scaled) - {"out"}
+    assert {k: large[k] for k in unchanged} == {k: small[k] for k in unchanged}
 
 
 def test_bad_config_exits_before_running(tmp_path, capsys):

@@ -78,25 +78,25 @@ def test_no_function_outside_tests_exceeds_80_lines():
 HAS_RUFF = importlib.util.find_spec("ruff") is not None
 
 
-@pytest.mark.skipif(not HAS_RUFF, reason="ruff is not installed (pip install -e .[dev])")
-def test_ruff_check_is_clean():
-    """`ruff check` with the rule sets pyproject.toml selects (F, E, W, I, B, D) finds nothing here."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", str(REPO)],
+def _ruff(*args: str) -> subprocess.CompletedProcess:
+    """`ruff ARGS --no-cache REPO` run from the repository root."""
+    return subprocess.run(
+        [sys.executable, "-m", "ruff", *args, "--no-cache", str(REPO)],
         cwd=REPO,
         capture_output=True,
         text=True,
     )
+
+
+@pytest.mark.skipif(not HAS_RUFF, reason="ruff is not installed (pip install -e .[dev])")
+def test_ruff_check_is_clean():
+    """`ruff check` with the rule sets pyproject.toml selects (F, E, W, I, B, D) finds nothing here."""
+    proc = _ruff("check", "--output-format", "concise")
     assert proc.returncode == 0, f"ruff check found problems:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"
 
 
 @pytest.mark.skipif(not HAS_RUFF, reason="ruff is not installed (pip install -e .[dev])")
 def test_ruff_format_is_clean():
     """Every Python file is as `ruff format` writes it (Markdown excluded in pyproject.toml)."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "ruff", "format", "--check", "--no-cache", str(REPO)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-    )
+    proc = _ruff("format", "--check")
     assert proc.returncode == 0, f"ruff format would change:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"
