@@ -22,21 +22,17 @@ import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 
+from liam_hf.modeling.modeling_liam import (
+    linear_on_packed_weight,
+    onednn_packing_available,
+    pack_linear_weight,
+)
+
 #: The input rows for which the packed kernel is used. The tower's weight shapes on 2 threads of an AMD EPYC
 #: without AVX-512 (`python -m benchmarks.packed_linear`): packed 2.1 to 2.8x torch's speed at 3 rows, 1.5 to
 #: 1.9x at 17, 1.1 to 1.2x at 50, equal at 100, slower at 1 row and from 200 rows on.
 PACKED_MIN_ROWS = 2
 PACKED_MAX_ROWS = 64
-
-
-def packing_available() -> bool:
-    """True when this torch build has oneDNN and the two operators the packed path calls."""
-    ops = torch.ops.mkldnn
-    return (
-        torch.backends.mkldnn.is_available()
-        and hasattr(ops, "_reorder_linear_weight")
-        and hasattr(ops, "_linear_pointwise")
-    )
 
 
 def _pair(value: Any) -> tuple:
@@ -57,7 +53,7 @@ class PackedLinears(TorchFunctionMode):
 
     def __init__(self, min_rows: int = PACKED_MIN_ROWS, max_rows: int = PACKED_MAX_ROWS) -> None:
         super().__init__()
-        if not packing_available():
+        if not onednn_packing_available():
             raise RuntimeError("PackedLinears needs a torch build with oneDNN (torch.backends.mkldnn)")
         self.min_rows, self.max_rows = min_rows, max_rows
         #: (data_ptr, shape, stride) -> (the weight, its version when packed, the packed copy)
@@ -96,7 +92,7 @@ class PackedLinears(TorchFunctionMode):
         key = (weight.data_ptr(), tuple(weight.shape), tuple(weight.stride()))
         entry = self._packed.get(key)
         if entry is None or entry[1] != weight._version:
-            packed = torch.ops.mkldnn._reorder_linear_weight(weight.detach().contiguous(), rows)
+            packed = pack_linear_weight(weight, rows)
             entry = (weight, weight._version, packed)
             self._packed[key] = entry
         return entry[2]
@@ -105,7 +101,7 @@ class PackedLinears(TorchFunctionMode):
         rows = x.numel() // x.shape[-1]
         flat = x.reshape(rows, x.shape[-1]).contiguous()
         packed = self._packed_weight(weight, rows)
-        out = torch.ops.mkldnn._linear_pointwise(flat, packed, bias, "none", [], "")
+        out = linear_on_packed_weight(flat, packed, bias)
         return out.view(*x.shape[:-1], weight.shape[0])
 
     def _patch_conv(self, args: tuple, kwargs: dict) -> torch.Tensor | None:

@@ -25,7 +25,7 @@ ALLOWED: dict[str, set[str]] = {
     "modeling": set(),
     "processing": set(),
     "precision": set(),
-    "packed_linear": set(),
+    "packed_linear": {"modeling"},
     "data": {"processing"},
     "synthetic": {"processing", "data"},
     "config_files": {"modeling"},
