@@ -1101,17 +1101,18 @@ def _compact(features: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, 
 def eval_mode(module: nn.Module) -> Iterator[None]:
     """Run `module` in eval mode and give every submodule back its own train / eval flag afterwards.
 
-    So a step-by-step caller never depends on, or changes, the mode its caller left the model in.
+    So a step-by-step caller never depends on, or changes, the mode its caller left the model in. Only the
+    submodules in training mode are switched and switched back: a model already in eval mode (an agent's,
+    at every step) costs one walk over its modules, not two assignments to each (2 ms for ViT-B-32).
     """
-    modules = list(module.modules())
-    modes = [m.training for m in modules]
-    for m in modules:  # what module.eval() does, without the cost of its recursive calls
+    training = [m for m in module.modules() if m.training]
+    for m in training:  # what module.eval() does, without the cost of its recursive calls
         m.training = False
     try:
         yield
     finally:
-        for m, mode in zip(modules, modes, strict=True):
-            m.training = mode
+        for m in training:
+            m.training = True
 
 
 @dataclass
