@@ -169,8 +169,8 @@ class LiamAgent:
         pixel_values = torch.stack(pixels).to(self.device)
         if self._packed is None:
             return {"pixel_values": pixel_values}
-        with torch.no_grad(), eval_mode(self.model), self._packed:
-            return {"image_embeds": self.model.get_image_features(pixel_values)}
+        with torch.no_grad(), eval_mode(self.model):
+            return {"image_embeds": self._packed.image_features(self.model, pixel_values)}
 
     def _map_inputs(self, semantic_maps: Sequence[Any]) -> dict[str, torch.Tensor]:
         config = self.model.config

@@ -9,6 +9,11 @@ oneDNN's kernel on a prepacked copy of its weight where that pays (float32 on a 
 kernel equals its stride (a ViT's patch embedding) is the same linear on the image's patches, and is run so.
 The outputs equal `F.linear`'s up to float rounding (a different summation order).
 
+A torch function mode sees every torch call made inside it, about 5% of the batch-1 tower's time in Python.
+`PackedLinears.image_features` therefore runs the plain blocks of a class-token ViT outside the mode, with
+their products called on the packed weights directly (`plain_vit_block`); the patch embedding and the
+class-token block run inside it.
+
 A packed copy is made on first use of a weight and kept with a reference to the weight: while the entry
 lives, no other tensor can take the weight's memory address, the key of the lookup. A weight changed in place
 (an optimiser step, `load_state_dict`) changes its version counter, and the copy is packed again.
@@ -20,12 +25,16 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 from torch.overrides import TorchFunctionMode
 
 from liam_hf.modeling.modeling_liam import (
+    class_token_readout,
     linear_on_packed_weight,
     onednn_packing_available,
     pack_linear_weight,
+    reads_class_token_only,
+    self_attention_block,
 )
 
 #: The input rows for which the packed kernel is used. The tower's weight shapes on 2 threads of an AMD EPYC
@@ -42,6 +51,32 @@ def _pair(value: Any) -> tuple:
 
 def _needs_grad(*tensors: torch.Tensor | None) -> bool:
     return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
+def plain_vit_block(block: nn.Module) -> bool:
+    """Whether `block` is an open_clip ViT block in eval mode that `PackedLinears` may run by its products.
+
+    That is a `ResidualAttentionBlock` with a fused `in_proj_weight`, scaled dot-product attention and none of
+    the optional parts (query / key norms, scaled cosine attention, head scales, inner norm, a separate
+    key / value norm), and an MLP of `c_fc`, `gelu`, `c_proj`: the block whose `self_attention_block` is
+    exactly what `PackedLinears._block` computes.
+    """
+    from open_clip.transformer import Attention, ResidualAttentionBlock
+
+    attention, mlp = getattr(block, "attn", None), getattr(block, "mlp", None)
+    return (
+        type(block) is ResidualAttentionBlock
+        and not block.training
+        and not hasattr(block, "ln_1_kv")
+        and type(attention) is Attention
+        and attention.in_proj_weight is not None
+        and attention.use_sdpa
+        and attention.logit_scale is None
+        and attention.head_scale is None
+        and all(type(m) is nn.Identity for m in (attention.ln_q, attention.ln_k, attention.ln_inner))
+        and isinstance(mlp, nn.Sequential)
+        and list(mlp._modules) == ["c_fc", "gelu", "c_proj"]
+    )
 
 
 class PackedLinears(TorchFunctionMode):
@@ -96,6 +131,50 @@ class PackedLinears(TorchFunctionMode):
             entry = (weight, weight._version, packed)
             self._packed[key] = entry
         return entry[2]
+
+    def linear(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """`F.linear(x, weight, bias)`, on the packed weight where the mode would take it."""
+        if x.ndim and self._packable(x, x.numel() // x.shape[-1], weight, bias):
+            return self._linear(x, weight, bias)
+        return F.linear(x, weight, bias)
+
+    def image_features(self, model: nn.Module, pixel_values: torch.Tensor) -> torch.Tensor:
+        """`model.get_image_features(pixel_values)` (fp32, no gradient) on packed weights.
+
+        For a class-token ViT the plain blocks run outside the mode (module docstring); any other tower runs
+        inside it as it is.
+        """
+        visual = getattr(model.clip, "visual", None)
+        fp32 = pixel_values.dtype == model.dtype == torch.float32
+        if visual is None or not fp32 or not reads_class_token_only(visual):
+            with self:
+                return model.get_image_features(pixel_values)
+        model.check_pixel_values(pixel_values)
+        with self:
+            x = visual._embeds(pixel_values)
+        for block in visual.transformer.resblocks[:-1]:
+            if plain_vit_block(block):
+                x = self._block(block, x)
+            else:
+                with self:
+                    x = self_attention_block(block, x)
+        with self:
+            return class_token_readout(visual, x)
+
+    def _block(self, block: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        """`self_attention_block(block, x)` of a `plain_vit_block`, its four products on packed weights."""
+        attention, mlp = block.attn, block.mlp
+        n, length, width = x.shape
+        qkv = self.linear(block.ln_1(x), attention.in_proj_weight, attention.in_proj_bias)
+        q, k, v = (
+            t.reshape(n, length, attention.num_heads, attention.head_dim).transpose(1, 2)
+            for t in qkv.chunk(3, dim=-1)
+        )
+        heads = F.scaled_dot_product_attention(q, k, v, scale=attention.scale)
+        heads = heads.transpose(1, 2).reshape(n, length, width)
+        x = x + block.ls_1(self.linear(heads, attention.out_proj.weight, attention.out_proj.bias))
+        hidden = mlp.gelu(self.linear(block.ln_2(x), mlp.c_fc.weight, mlp.c_fc.bias))
+        return x + block.ls_2(self.linear(hidden, mlp.c_proj.weight, mlp.c_proj.bias))
 
     def _linear(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         rows = x.numel() // x.shape[-1]

@@ -231,9 +231,17 @@ def class_token_image_features(visual: nn.Module, pixel_values: torch.Tensor) ->
     full tower up to float rounding, gradients included.
     """
     x = visual._embeds(pixel_values)
-    *blocks, last = visual.transformer.resblocks
-    for block in blocks:
+    for block in visual.transformer.resblocks[:-1]:
         x = self_attention_block(block, x)
+    return class_token_readout(visual, x)
+
+
+def class_token_readout(visual: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The last block of a `reads_class_token_only` ViT from the class token, pooled and projected.
+
+    (N, L, W) tokens entering the last block -> (N, D) image features.
+    """
+    last = visual.transformer.resblocks[-1]
     tokens = last.ln_1(x)
     cls = x[:, :1] + last.ls_1(last.attn(tokens[:, :1], k_x=tokens, v_x=tokens))
     cls = cls + last.ls_2(last.mlp(last.ln_2(cls)))
@@ -984,13 +992,17 @@ class LiamPreTrainedModel(PreTrainedModel):
         last = torch.where(input_ids != 0, positions, -1).amax(dim=1, keepdim=True)
         return features, positions <= last
 
-    def get_image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        """Pooled, projected CLIP image features: (N, 3, S, S) CLIP-normalised pixels -> (N, D_clip)."""
+    def check_pixel_values(self, pixel_values: torch.Tensor) -> None:
+        """Raise a ValueError unless `pixel_values` is (N, 3, S, S) at this model's image size S."""
         size = self.config.image_size
         if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != (3, size, size):
             raise ValueError(
                 f"pixel_values must have shape (N, 3, {size}, {size}); got {_shape(pixel_values)}"
             )
+
+    def get_image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """Pooled, projected CLIP image features: (N, 3, S, S) CLIP-normalised pixels -> (N, D_clip)."""
+        self.check_pixel_values(pixel_values)
         pixel_values = pixel_values.to(self.dtype)  # inputs follow the model's dtype (bf16 models, ...)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._clip_frozen):
             visual = getattr(self.clip, "visual", None)

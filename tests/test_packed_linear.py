@@ -158,3 +158,68 @@ def test_an_agent_with_packed_weights_can_be_copied_and_pickled():
     first, second = agent.act(frame, semantic_map), twin.act(frame, semantic_map)
     assert first.action == second.action
     assert (first.action_logits - second.action_logits).abs().max().item() <= 1e-5
+
+
+class _CountingPackedLinears(PackedLinears):
+    """PackedLinears that counts the torch calls its mode intercepts."""
+
+    calls = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.calls += 1
+        return super().__torch_function__(func, types, args, kwargs)
+
+
+def _three_block_vit_model() -> LiamForActionPrediction:
+    vision_cfg = {"image_size": 32, "layers": 3, "width": 64, "patch_size": 8}  # 17 tokens a frame
+    clip_config = {**tiny_liam_config().clip_model_config, "vision_cfg": vision_cfg}
+    torch.manual_seed(0)
+    return LiamForActionPrediction(tiny_liam_config(clip_model_config=clip_config)).eval()
+
+
+def test_image_features_equal_get_image_features_with_the_plain_blocks_outside_the_mode():
+    model = _three_block_vit_model()
+    pixels = torch.randn(2, 3, 32, 32)
+    outside, inside = _CountingPackedLinears(), _CountingPackedLinears()
+    with torch.no_grad():
+        expected = model.get_image_features(pixels)
+        got = outside.image_features(model, pixels)
+        with inside:
+            in_mode = model.get_image_features(pixels)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(in_mode, expected, rtol=1e-5, atol=1e-5)
+    assert len(outside) == len(inside) > 8  # the two plain blocks' four products each took the packed kernel
+    assert outside.calls < inside.calls / 2  # their other calls did not pass through the mode
+
+
+def test_image_features_checks_the_pixels_and_runs_other_towers_and_dtypes_inside_the_mode():
+    model = _three_block_vit_model()
+    packed = _CountingPackedLinears()
+    with torch.no_grad(), pytest.raises(ValueError, match=r"pixel_values must have shape \(N, 3, 32, 32\)"):
+        packed.image_features(model, torch.randn(2, 3, 30, 30))
+    resnet = {"image_size": 64, "layers": [1, 1, 1, 1], "width": 16}
+    clip_config = {**tiny_liam_config().clip_model_config, "vision_cfg": resnet}
+    torch.manual_seed(0)
+    other = LiamForActionPrediction(tiny_liam_config(clip_model_config=clip_config)).eval()
+    pixels = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(packed.image_features(other, pixels), other.get_image_features(pixels))
+    assert packed.calls > 0
+
+
+def test_plain_vit_block_accepts_only_what_the_packed_block_computes():
+    from open_clip.transformer import ResidualAttentionBlock
+
+    from liam_hf.packed_linear import plain_vit_block
+
+    torch.manual_seed(0)
+    scaled = ResidualAttentionBlock(64, 4, ls_init_value=0.5).eval()  # LayerScale: called as the block does
+    assert plain_vit_block(scaled)
+    x = torch.randn(1, 17, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(PackedLinears()._block(scaled, x), scaled(x), rtol=1e-5, atol=1e-5)
+    assert not plain_vit_block(ResidualAttentionBlock(64, 4).train())  # dropout would apply
+    assert not plain_vit_block(ResidualAttentionBlock(64, 4, is_cross_attention=True).eval())
+    head_scaled = ResidualAttentionBlock(64, 4).eval()
+    head_scaled.attn.head_scale = torch.nn.Parameter(torch.ones(4, 1, 1))
+    assert not plain_vit_block(head_scaled)
