@@ -5,9 +5,9 @@ projects queries, keys and values with three products of a third of `in_proj_wei
 `get_image_features` runs every block before the class-token block through `self_attention_block`, one
 product of the whole weight. Interleaved in one process, `get_image_features` as it is (`fused`) and with
 each such block called as open_clip calls it (`three_products`, the code before), on the ViT-B-32 config
-(random weights, fp32): the agent's frame at batch 1, plain and inside `PackedLinears` as `LiamAgent`
-encodes it, and the feature cache's batch of 32; then the agent's whole decision (`LiamAgent.act` on a raw
-frame after 100 steps, `benchmarks.agent`). Medians in ms, speedups, and the largest feature difference.
+(random weights, fp32): a frame at batch 1, plain and inside `PackedLinears`, and the feature cache's batch
+of 32. Medians in ms, speedups, and the largest feature difference. (`LiamAgent` runs such blocks through
+`PackedLinears.image_features`, one product too: `benchmarks.packed_linear`.)
 
     python -m benchmarks.fused_qkv [--repeats 9] [--json FILE]
 """
@@ -38,19 +38,17 @@ def _variants(fn: Callable[[], Any]) -> dict[str, Callable[[], Any]]:
     return {"three_products": three_products, "fused": fn}
 
 
-def _compare(fn: Callable[[], Any], repeats: int, outputs: bool = True) -> dict[str, float]:
+def _compare(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
     variants = _variants(fn)
     t = interleaved(variants, repeats)
     out = {f"{name}_ms": 1e3 * s for name, s in t.items()}
     out["speedup"] = t["three_products"] / t["fused"]
-    if outputs:
-        out["max_abs_diff"] = float((variants["three_products"]() - variants["fused"]()).abs().max())
+    out["max_abs_diff"] = float((variants["three_products"]() - variants["fused"]()).abs().max())
     return out
 
 
 def measure(repeats: int) -> dict[str, Any]:
-    """The four comparisons, fp32, the process's threads."""
-    from benchmarks.agent import _agent_decision
+    """The three comparisons, fp32, the process's threads."""
     from benchmarks.train_step import full_size_model
     from liam_hf.packed_linear import PackedLinears
 
@@ -70,8 +68,6 @@ def measure(repeats: int) -> dict[str, Any]:
             "batch_1_packed": _compare(packed_one, repeats),
             "batch_32": _compare(lambda: model.get_image_features(batch), repeats),
         }
-    decide, _ = _agent_decision(model, 100)
-    out["agent_decision_after_100_steps"] = _compare(decide, repeats, outputs=False)
     return {**out, "cpu": cpu_description()}
 
 
