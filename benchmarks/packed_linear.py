@@ -20,7 +20,6 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from liam_hf.modeling.modeling_liam import linear_on_packed_weight, pack_linear_weight
 
 from benchmarks.common import benchmark_main, cpu_description, interleaved
 from benchmarks.train_step import full_size_model
@@ -38,10 +37,12 @@ def _linears(repeats: int) -> dict[str, Any]:
         weight, bias = torch.randn(*shape, generator=g), torch.randn(shape[0], generator=g)
         for rows in ROWS:
             x = torch.randn(rows, shape[1], generator=g)
-            packed_weight = pack_linear_weight(weight, rows)
+            packed_weight = torch.ops.mkldnn._reorder_linear_weight(weight, rows)
             fns = {
                 "torch": lambda x=x, w=weight, b=bias: F.linear(x, w, b),
-                "packed": lambda x=x, p=packed_weight, b=bias: linear_on_packed_weight(x, p, b),
+                "packed": lambda x=x, p=packed_weight, b=bias: torch.ops.mkldnn._linear_pointwise(
+                    x, p, b, "none", [], ""
+                ),
             }
             t = interleaved(fns, repeats)
             gflop = 2 * rows * shape[0] * shape[1] / 1e9

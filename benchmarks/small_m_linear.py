@@ -3,16 +3,13 @@
 A cached agent step pushes 1 row (the map encoder's last linear) or 3 rows (the frame, action and map tokens
 of the step) through each linear of the fusion part, and its 127 MB of weights do not stay in the CPU's
 cache from one linear to the next. This times, for the full-size model's weight shapes,
-`torch.nn.functional.linear` (`x @ W^T`, MKL on x86), `W @ x^T` (what `LiamLinear` runs for one row on a
-CPU) and oneDNN's linear on a weight packed once (`pack_linear_weight`, what `LiamLinear` runs for 2 to
-`FEW_ROWS` fp32 rows), interleaved, as GB/s of weights read (a kernel that reads each weight once per call is
-at the machine's read bandwidth), with the largest difference of each output from torch's. "warm": ten calls
-in a row on the same weight; "cold": a 64 MB copy before each call pushes the weight out of the cache first,
-as in a cached step. Last, the full-size model's cached step after 100 steps (`benchmarks.agent`),
-interleaved, with `LiamLinear` as it is (`liam_linear`), with its packed kernel off so that 2 to `FEW_ROWS`
-rows take `W @ x^T` too (`w_xt_only`, the code before the packed kernel), and on `nn.Linear`'s forward
-(`nn_linear`): `step_ms`, `step_speedup` (nn_linear over liam_linear) and `packed_step_speedup`
-(w_xt_only over liam_linear).
+`torch.nn.functional.linear` (`x @ W^T`, MKL on x86), `W @ x^T` (what `LiamLinear` runs for up to
+`FEW_ROWS` rows on a CPU) and oneDNN's linear on prepacked weights, interleaved, as GB/s of weights read (a
+kernel that reads each weight once per call is at the machine's read bandwidth), with the largest difference
+of each output from torch's. "warm": ten calls in a row on the same weight; "cold": a 64 MB copy before each
+call pushes the weight out of the cache first, as in a cached step. Last, the full-size model's cached step
+after 100 steps (`benchmarks.agent`), interleaved with `LiamLinear` on its `W @ x^T` path and on
+`nn.Linear`'s: `step_ms` and `step_speedup`.
 
     python -m benchmarks.small_m_linear [--repeats 50] [--json FILE]
 """
@@ -36,13 +33,11 @@ OTHERS = ("w_xt", "onednn")  # the kernels compared with torch's
 
 def kernels(weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> dict[str, Callable[[], Any]]:
     """The three fp32 linear kernels on the same weight and input."""
-    from liam_hf.modeling.modeling_liam import linear_on_packed_weight, pack_linear_weight
-
-    packed = pack_linear_weight(weight, x.shape[0])
+    packed = weight.to_mkldnn()
     return {
         "torch": lambda: torch.nn.functional.linear(x, weight, bias),
         "w_xt": lambda: torch.addmm(bias.unsqueeze(1), weight, x.t()).t(),
-        "onednn": lambda: linear_on_packed_weight(x, packed, bias),
+        "onednn": lambda: torch._C._nn.mkldnn_linear(x.to_mkldnn(), packed, bias).to_dense(),
     }
 
 
@@ -85,36 +80,33 @@ def measure(repeats: int) -> dict[str, Any]:
                 }
     out["step_ms"] = _step_times(repeats)
     out["step_speedup"] = round(out["step_ms"]["nn_linear"] / out["step_ms"]["liam_linear"], 3)
-    out["packed_step_speedup"] = round(out["step_ms"]["w_xt_only"] / out["step_ms"]["liam_linear"], 3)
     return out
 
 
 def _step_times(repeats: int) -> dict[str, float]:
-    """Median ms of the full-size cached step: LiamLinear as it is, without its packed kernel, nn.Linear's."""
+    """Median ms of the full-size cached step with LiamLinear's few-row path, and with nn.Linear's forward."""
     from liam_hf.modeling import modeling_liam
 
     from benchmarks.agent import step_pair
     from benchmarks.train_step import full_size_model
 
     cached, _, _ = step_pair(full_size_model().eval(), 100)
-    few_rows, packing = modeling_liam.LiamLinear.forward, modeling_liam._ONEDNN_PACKING
+    few_rows = modeling_liam.LiamLinear.forward
 
-    def variant(forward: Callable[..., Any], packed: bool) -> Callable[[], Any]:
+    def with_forward(forward: Callable[..., Any]) -> Callable[[], Any]:
         def run() -> Any:
-            modeling_liam.LiamLinear.forward, modeling_liam._ONEDNN_PACKING = forward, packed
+            modeling_liam.LiamLinear.forward = forward
             try:
                 return cached()
             finally:
-                modeling_liam.LiamLinear.forward, modeling_liam._ONEDNN_PACKING = few_rows, packing
+                modeling_liam.LiamLinear.forward = few_rows
 
         return run
 
-    fns = {
-        "liam_linear": variant(few_rows, packing),
-        "w_xt_only": variant(few_rows, False),
-        "nn_linear": variant(torch.nn.Linear.forward, packing),
-    }
-    return {name: round(1e3 * t, 3) for name, t in interleaved(fns, repeats).items()}
+    times = interleaved(
+        {"liam_linear": with_forward(few_rows), "nn_linear": with_forward(torch.nn.Linear.forward)}, repeats
+    )
+    return {name: round(1e3 * t, 3) for name, t in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:

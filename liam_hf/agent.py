@@ -21,13 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from liam_hf.modeling.modeling_liam import (
-    LiamEpisodes,
-    LiamForActionPrediction,
-    eval_mode,
-    onednn_packing_available,
-)
-from liam_hf.packed_linear import PackedLinears
+from liam_hf.modeling.modeling_liam import LiamEpisodes, LiamForActionPrediction, eval_mode
+from liam_hf.packed_linear import PackedLinears, packing_available
 from liam_hf.processing.processing_liam import STOP_ACTION
 
 
@@ -94,7 +89,7 @@ class LiamAgent:
         self.temperature = temperature
         self._generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self.episodes: LiamEpisodes | None = None
-        self._packed = PackedLinears() if pack_image_tower and onednn_packing_available() else None
+        self._packed = PackedLinears() if pack_image_tower and packing_available() else None
 
     @property
     def device(self) -> torch.device:

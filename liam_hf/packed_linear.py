@@ -28,20 +28,23 @@ import torch.nn.functional as F
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
-from liam_hf.modeling.modeling_liam import (
-    class_token_readout,
-    linear_on_packed_weight,
-    onednn_packing_available,
-    pack_linear_weight,
-    reads_class_token_only,
-    self_attention_block,
-)
+from liam_hf.modeling.modeling_liam import class_token_readout, reads_class_token_only, self_attention_block
 
 #: The input rows for which the packed kernel is used. The tower's weight shapes on 2 threads of an AMD EPYC
 #: without AVX-512 (`python -m benchmarks.packed_linear`): packed 2.1 to 2.8x torch's speed at 3 rows, 1.5 to
 #: 1.9x at 17, 1.1 to 1.2x at 50, equal at 100, slower at 1 row and from 200 rows on.
 PACKED_MIN_ROWS = 2
 PACKED_MAX_ROWS = 64
+
+
+def packing_available() -> bool:
+    """True when this torch build has oneDNN and the two operators the packed path calls."""
+    ops = torch.ops.mkldnn
+    return (
+        torch.backends.mkldnn.is_available()
+        and hasattr(ops, "_reorder_linear_weight")
+        and hasattr(ops, "_linear_pointwise")
+    )
 
 
 def _pair(value: Any) -> tuple:
@@ -88,7 +91,7 @@ class PackedLinears(TorchFunctionMode):
 
     def __init__(self, min_rows: int = PACKED_MIN_ROWS, max_rows: int = PACKED_MAX_ROWS) -> None:
         super().__init__()
-        if not onednn_packing_available():
+        if not packing_available():
             raise RuntimeError("PackedLinears needs a torch build with oneDNN (torch.backends.mkldnn)")
         self.min_rows, self.max_rows = min_rows, max_rows
         #: (data_ptr, shape, stride) -> (the weight, its version when packed, the packed copy)
@@ -127,7 +130,7 @@ class PackedLinears(TorchFunctionMode):
         key = (weight.data_ptr(), tuple(weight.shape), tuple(weight.stride()))
         entry = self._packed.get(key)
         if entry is None or entry[1] != weight._version:
-            packed = pack_linear_weight(weight, rows)
+            packed = torch.ops.mkldnn._reorder_linear_weight(weight.detach().contiguous(), rows)
             entry = (weight, weight._version, packed)
             self._packed[key] = entry
         return entry[2]
@@ -180,7 +183,7 @@ class PackedLinears(TorchFunctionMode):
         rows = x.numel() // x.shape[-1]
         flat = x.reshape(rows, x.shape[-1]).contiguous()
         packed = self._packed_weight(weight, rows)
-        out = linear_on_packed_weight(flat, packed, bias)
+        out = torch.ops.mkldnn._linear_pointwise(flat, packed, bias, "none", [], "")
         return out.view(*x.shape[:-1], weight.shape[0])
 
     def _patch_conv(self, args: tuple, kwargs: dict) -> torch.Tensor | None:

@@ -205,7 +205,7 @@ def self_attention_block(block: nn.Module, x: torch.Tensor) -> torch.Tensor:
     open_clip's block hands its own input to `Attention` as the keys and values too, and `Attention` then
     projects the three with three products of a third of `in_proj_weight` each; called with the input alone
     it takes one product of the whole weight: the same arithmetic per output (equal up to float rounding),
-    faster on the agent's 50 rows (benchmarks/class_token_block.py). Any other block runs as it is.
+    faster on the agent's 50 rows (benchmarks/fused_qkv.py). Any other block runs as it is.
     """
     from open_clip.transformer import Attention, ResidualAttentionBlock
 
@@ -343,85 +343,30 @@ class LiamDropout(nn.Dropout):
         return dropout(x, self.p, self.training)
 
 
-#: Rows up to which `LiamLinear` on a CPU without a gradient takes its few-row kernels: a cached agent step
-#: pushes 1 to 3 rows through each linear, where torch's `x @ W^T` kernel reads a weight that is not in the
-#: CPU's cache at half the speed (benchmarks/small_m_linear.py, "cold" rows).
+#: Rows up to which `LiamLinear` on a CPU computes `W @ x^T`: a cached agent step pushes 1 to 3 rows through
+#: each linear, where torch's `x @ W^T` kernel reads a weight that is not in the CPU's cache at half the
+#: speed (benchmarks/small_m_linear.py, "cold" rows).
 FEW_ROWS = 4
 
 
-def onednn_packing_available() -> bool:
-    """True when this torch build has oneDNN and the two operators that linears on packed weights call."""
-    ops = torch.ops.mkldnn
-    return (
-        torch.backends.mkldnn.is_available()
-        and hasattr(ops, "_reorder_linear_weight")
-        and hasattr(ops, "_linear_pointwise")
-    )
-
-
-def pack_linear_weight(weight: torch.Tensor, rows: int) -> torch.Tensor:
-    """An fp32 (out, in) weight reordered once into oneDNN's blocked layout for products of ~`rows` rows."""
-    return torch.ops.mkldnn._reorder_linear_weight(weight.detach().contiguous(), rows)
-
-
-def linear_on_packed_weight(x: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """`F.linear` of a contiguous (rows, in) `x` on a weight from `pack_linear_weight`: (rows, out)."""
-    return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
-
-
 class LiamLinear(nn.Linear):
-    """`nn.Linear` with faster CPU kernels for the few rows of an agent's cached step.
+    """`nn.Linear` that computes a few rows on a CPU as `W @ x^T`, which streams the weight row by row.
 
-    Without a gradient to compute, on a CPU, up to `FEW_ROWS` rows: one row is `W @ x^T`, which streams the
-    weight row by row; 2 to `FEW_ROWS` fp32 rows (a cached step's frame, action and map tokens) take
-    oneDNN's kernel on a copy of the weight packed on first use and packed again when the weight changes
-    (in place, or replaced), about 2x faster at 3 rows (benchmarks/small_m_linear.py). Same parameters and
-    state dict as `nn.Linear`; outputs equal it up to float rounding (the sums run in another order).
-    Training (a gradient to compute) and every other device take `nn.Linear`'s path.
+    Same parameters and state dict as `nn.Linear`; outputs equal it up to float rounding (the sums run in
+    another order). Training (a gradient to compute) and every other device take `nn.Linear`'s path.
     """
-
-    #: (the weight packed, its data_ptr and version then, the packed copy); never saved or copied.
-    _packed: tuple[torch.Tensor, int, int, torch.Tensor] | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        """Module state without the packed copy: oneDNN's opaque tensors cannot be copied (packed again)."""
-        return {**super().__getstate__(), "_packed": None}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         rows = x.numel() // self.in_features
         grad = torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad)
         if x.device.type != "cpu" or grad or not 0 < rows <= FEW_ROWS:
             return super().forward(x)
-        if rows > 1 and self._packable(x):
-            out = linear_on_packed_weight(
-                x.reshape(rows, self.in_features).contiguous(), self._packed_weight(rows), self.bias
-            )
-            return out.view(*x.shape[:-1], self.out_features)
         flat = x.reshape(rows, self.in_features).t()
         if self.bias is None:
             out = self.weight @ flat
         else:
             out = torch.addmm(self.bias.unsqueeze(1), self.weight, flat)
         return out.t().contiguous().view(*x.shape[:-1], self.out_features)
-
-    def _packable(self, x: torch.Tensor) -> bool:
-        """fp32 input and weight, a weight with a version counter (no inference tensor), oneDNN present."""
-        return (
-            x.dtype == self.weight.dtype == torch.float32
-            and not self.weight.is_inference()
-            and _ONEDNN_PACKING
-        )
-
-    def _packed_weight(self, rows: int) -> torch.Tensor:
-        """The packed copy of the weight as it is now (a new Parameter, new data or an in-place change)."""
-        weight, entry = self.weight, self._packed
-        if entry is None or entry[0] is not weight or entry[1:3] != (weight.data_ptr(), weight._version):
-            entry = (weight, weight.data_ptr(), weight._version, pack_linear_weight(weight, rows))
-            self._packed = entry
-        return entry[3]
-
-
-_ONEDNN_PACKING = onednn_packing_available()
 
 
 class LiamAdapter(nn.Module):

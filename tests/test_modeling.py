@@ -23,7 +23,6 @@ from liam_hf.modeling.modeling_liam import (
     LiamForContrastivePretraining,
     build_open_clip_model,
     liam_attention_mask,
-    onednn_packing_available,
     reads_class_token_only,
     self_attention_block,
 )
@@ -583,39 +582,6 @@ def test_liam_linear_equals_nn_linear_on_few_rows_and_is_nn_linear_when_training
     x = torch.randn(1, 3, 48, requires_grad=True)
     assert torch.equal(fast(x), plain(x))  # a gradient to compute: nn.Linear's own kernel
     assert list(fast.state_dict()) == ["weight", "bias"]
-
-
-@pytest.mark.skipif(not onednn_packing_available(), reason="torch built without oneDNN")
-def test_liam_linear_packs_its_weight_again_whenever_the_weight_changes_and_never_saves_the_copy():
-    import pickle
-
-    from liam_hf.modeling.modeling_liam import LiamLinear
-
-    torch.manual_seed(0)
-    fast, x = LiamLinear(48, 40), torch.randn(3, 48)
-
-    def check(module: torch.nn.Module) -> None:
-        with torch.no_grad():
-            out = module(x)
-        torch.testing.assert_close(out, torch.nn.functional.linear(x, module.weight, module.bias))
-
-    check(fast)
-    assert fast._packed is not None  # 3 rows, no gradient: the packed kernel
-    with torch.no_grad():
-        fast.weight.mul_(2)  # in place (an optimiser step, load_state_dict)
-    check(fast)
-    fast.weight = torch.nn.Parameter(torch.randn(40, 48))  # a new Parameter
-    check(fast)
-    fast.weight.data = torch.randn(40, 48)  # new data under the same Parameter
-    check(fast)
-    for copied in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast))):
-        assert copied._packed is None
-        check(copied)
-    assert list(fast.state_dict()) == ["weight", "bias"]
-    one_row = LiamLinear(48, 40)
-    with torch.no_grad():
-        one_row(torch.randn(1, 48))
-    assert one_row._packed is None  # one row streams the weight itself
 
 
 def test_self_attention_blocks_project_queries_keys_and_values_in_one_product():

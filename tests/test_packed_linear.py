@@ -10,13 +10,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import tiny_liam_config
-from liam_hf.modeling.modeling_liam import LiamForActionPrediction, onednn_packing_available
+from liam_hf.modeling.modeling_liam import LiamForActionPrediction
 from liam_hf.processing.processing_liam import LiamProcessor
 
 from liam_hf.agent import LiamAgent
-from liam_hf.packed_linear import PACKED_MAX_ROWS, PACKED_MIN_ROWS, PackedLinears
+from liam_hf.packed_linear import PACKED_MAX_ROWS, PACKED_MIN_ROWS, PackedLinears, packing_available
 
-pytestmark = pytest.mark.skipif(not onednn_packing_available(), reason="torch built without oneDNN")
+pytestmark = pytest.mark.skipif(not packing_available(), reason="torch built without oneDNN")
 
 
 def _weights(out_features: int = 48, in_features: int = 40) -> tuple[torch.Tensor, torch.Tensor]:
