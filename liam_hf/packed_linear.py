@@ -9,7 +9,7 @@ oneDNN's kernel on a prepacked copy of its weight where that pays (float32 on a 
 kernel equals its stride (a ViT's patch embedding) is the same linear on the image's patches, and is run so.
 The outputs equal `F.linear`'s up to float rounding (a different summation order).
 
-A torch function mode sees every torch call made inside it, about 5% of the batch-1 tower's time in Python.
+A torch function mode sees every torch call made inside it: about 3% of the batch-1 tower's time in Python.
 `PackedLinears.image_features` therefore runs the plain blocks of a class-token ViT outside the mode, with
 their products called on the packed weights directly (`plain_vit_block`); the patch embedding and the
 class-token block run inside it.
