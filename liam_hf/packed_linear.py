@@ -72,6 +72,7 @@ def plain_vit_block(block: nn.Module) -> bool:
         and not block.training
         and not hasattr(block, "ln_1_kv")
         and type(attention) is Attention
+        and not attention.training
         and attention.in_proj_weight is not None
         and attention.use_sdpa
         and attention.logit_scale is None
@@ -85,8 +86,9 @@ def plain_vit_block(block: nn.Module) -> bool:
 class PackedLinears(TorchFunctionMode):
     """A torch function mode: `F.linear` on prepacked oneDNN weights where that is faster.
 
-    Use it around inference calls (`with packed: model.get_image_features(pixels)`); one instance keeps its
-    packed copies across calls, so each weight is packed once.
+    Use it around inference calls (`with packed: model.get_image_features(pixels)`), or for a LIAM model's
+    image features call `packed.image_features(model, pixels)`, which runs a ViT's plain blocks outside the
+    mode; one instance keeps its packed copies across calls, so each weight is packed once.
     """
 
     def __init__(self, min_rows: int = PACKED_MIN_ROWS, max_rows: int = PACKED_MAX_ROWS) -> None:

@@ -205,13 +205,16 @@ def self_attention_block(block: nn.Module, x: torch.Tensor) -> torch.Tensor:
     open_clip's block hands its own input to `Attention` as the keys and values too, and `Attention` then
     projects the three with three products of a third of `in_proj_weight` each; called with the input alone
     it takes one product of the whole weight: the same arithmetic per output (equal up to float rounding),
-    faster on the agent's 50 rows (benchmarks/fused_qkv.py). Any other block runs as it is.
+    faster on the agent's 50 rows and the feature cache's batches (benchmarks/fused_qkv.py). With a gradient
+    to compute, and for any other block, the block runs as it is, so training steps the tower exactly as
+    open_clip's own block does.
     """
     from open_clip.transformer import Attention, ResidualAttentionBlock
 
     attention = getattr(block, "attn", None)
     fused = (
-        type(block) is ResidualAttentionBlock
+        not torch.is_grad_enabled()
+        and type(block) is ResidualAttentionBlock
         and type(attention) is Attention
         and attention.in_proj_weight is not None
         and not hasattr(block, "ln_1_kv")

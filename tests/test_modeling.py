@@ -604,6 +604,10 @@ def test_self_attention_blocks_project_queries_keys_and_values_in_one_product():
     assert weights == [3 * 64, 64, 4 * 64, 64]  # q/k/v, output, MLP in and out
     with torch.no_grad():
         torch.testing.assert_close(out, block(x))
+    weights.clear()
+    with Linears():  # with a gradient to compute: open_clip's own block, bit for bit
+        trained = self_attention_block(block, x)
+    assert weights == [64, 64, 64, 64, 4 * 64, 64] and torch.equal(trained, block(x))
 
 
 @pytest.mark.parametrize(
