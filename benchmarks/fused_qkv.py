@@ -3,9 +3,9 @@
 open_clip 4.x's `ResidualAttentionBlock` hands its own input to `Attention` as keys and values, which then
 projects queries, keys and values with three products of a third of `in_proj_weight` each;
 `get_image_features` without a gradient runs every block before the class-token block through
-`self_attention_block`, one
-product of the whole weight. Interleaved in one process, `get_image_features` as it is (`fused`) and with
-each such block called as open_clip calls it (`three_products`, the code before), on the ViT-B-32 config
+`self_attention_block`, one product of the whole weight. Interleaved in one process, `get_image_features`
+as it is (`fused`) and with each such block called as open_clip calls it (`three_products`, the code
+before), on the ViT-B-32 config
 (random weights, fp32): a frame at batch 1, plain and inside `PackedLinears`, and the feature cache's batch
 of 32. Medians in ms, speedups, and the largest feature difference. (`LiamAgent` runs such blocks through
 `PackedLinears.image_features`, one product too: `benchmarks.packed_linear`.)
