@@ -5,10 +5,10 @@ projects queries, keys and values with three products of a third of `in_proj_wei
 `get_image_features` without a gradient runs every block before the class-token block through
 `self_attention_block`, one product of the whole weight. Interleaved in one process, `get_image_features`
 as it is (`fused`) and with each such block called as open_clip calls it (`three_products`, the code
-before), on the ViT-B-32 config
-(random weights, fp32): a frame at batch 1, plain and inside `PackedLinears`, and the feature cache's batch
-of 32. Medians in ms, speedups, and the largest feature difference. (`LiamAgent` runs such blocks through
-`PackedLinears.image_features`, one product too: `benchmarks.packed_linear`.)
+before), on the ViT-B-32 config (random weights, fp32): a frame at batch 1, plain and inside
+`PackedLinears`, and the feature cache's batch of 32. Medians in ms, speedups, and the largest feature
+difference. (`LiamAgent` runs such blocks through `PackedLinears.image_features`, one product too:
+`benchmarks.packed_linear`.)
 
     python -m benchmarks.fused_qkv [--repeats 9] [--json FILE]
 """
