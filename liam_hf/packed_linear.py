@@ -28,7 +28,12 @@ import torch.nn.functional as F
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
-from liam_hf.modeling.modeling_liam import class_token_readout, reads_class_token_only, self_attention_block
+from liam_hf.modeling.modeling_liam import (
+    class_token_readout,
+    fused_qkv_block,
+    reads_class_token_only,
+    self_attention_block,
+)
 
 #: The input rows for which the packed kernel is used. The tower's weight shapes on 2 threads of an AMD EPYC
 #: without AVX-512 (`python -m benchmarks.packed_linear`): packed 2.1 to 2.8x torch's speed at 3 rows, 1.5 to
@@ -59,21 +64,16 @@ def _needs_grad(*tensors: torch.Tensor | None) -> bool:
 def plain_vit_block(block: nn.Module) -> bool:
     """Whether `block` is an open_clip ViT block in eval mode that `PackedLinears` may run by its products.
 
-    That is a `ResidualAttentionBlock` with a fused `in_proj_weight`, scaled dot-product attention and none of
-    the optional parts (query / key norms, scaled cosine attention, head scales, inner norm, a separate
-    key / value norm), and an MLP of `c_fc`, `gelu`, `c_proj`: the block whose `self_attention_block` is
-    exactly what `PackedLinears._block` computes.
+    That is a `fused_qkv_block` with scaled dot-product attention and none of the optional parts (query / key
+    norms, scaled cosine attention, head scales, inner norm), and an MLP of `c_fc`, `gelu`, `c_proj`: the
+    block whose `self_attention_block` is exactly what `PackedLinears._block` computes.
     """
-    from open_clip.transformer import Attention, ResidualAttentionBlock
-
-    attention, mlp = getattr(block, "attn", None), getattr(block, "mlp", None)
+    if not fused_qkv_block(block):
+        return False
+    attention, mlp = block.attn, block.mlp
     return (
-        type(block) is ResidualAttentionBlock
-        and not block.training
-        and not hasattr(block, "ln_1_kv")
-        and type(attention) is Attention
+        not block.training
         and not attention.training
-        and attention.in_proj_weight is not None
         and attention.use_sdpa
         and attention.logit_scale is None
         and attention.head_scale is None

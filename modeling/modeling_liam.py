@@ -209,20 +209,26 @@ def self_attention_block(block: nn.Module, x: torch.Tensor) -> torch.Tensor:
     to compute, and for any other block, the block runs as it is, so training steps the tower exactly as
     open_clip's own block does.
     """
+    if torch.is_grad_enabled() or not fused_qkv_block(block):
+        return block(x)
+    x = x + block.ls_1(block.attn(block.ln_1(x)))
+    return x + block.ls_2(block.mlp(block.ln_2(x)))
+
+
+def fused_qkv_block(block: nn.Module) -> bool:
+    """Whether `block` is an open_clip `ResidualAttentionBlock` whose `Attention` has one `in_proj_weight`.
+
+    Such a block's self-attention can project queries, keys and values in one product
+    (`self_attention_block`); a cross-attention block (`ln_1_kv`) cannot.
+    """
     from open_clip.transformer import Attention, ResidualAttentionBlock
 
-    attention = getattr(block, "attn", None)
-    fused = (
-        not torch.is_grad_enabled()
-        and type(block) is ResidualAttentionBlock
-        and type(attention) is Attention
-        and attention.in_proj_weight is not None
+    return (
+        type(block) is ResidualAttentionBlock
+        and type(getattr(block, "attn", None)) is Attention
+        and block.attn.in_proj_weight is not None
         and not hasattr(block, "ln_1_kv")
     )
-    if not fused:
-        return block(x)
-    x = x + block.ls_1(attention(block.ln_1(x)))
-    return x + block.ls_2(block.mlp(block.ln_2(x)))
 
 
 def class_token_image_features(visual: nn.Module, pixel_values: torch.Tensor) -> torch.Tensor:
