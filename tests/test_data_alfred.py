@@ -133,19 +133,23 @@ def write_trial(
         data["pddl_params"] = {"object_target": "Apple"}
         data["plan"] = {"high_pddl": [], "low_actions": lows}
     if frames:
-        from PIL import Image
-
-        raw = trial_dir / "raw_images"
-        raw.mkdir(exist_ok=True)
-        images, k = [], 0
-        for low_idx, low in enumerate(lows):
-            for _ in range(2):  # two frames per low action, as ALFRED's smooth motion
-                Image.new("RGB", (8, 8), (k % 256, low_idx, 7)).save(raw / f"{k:09d}.jpg")
-                images.append({"high_idx": low["high_idx"], "image_name": f"{k:09d}.png", "low_idx": low_idx})
-                k += 1
-        data["images"] = images
+        data["images"] = _write_frames(trial_dir / "raw_images", lows)
     (trial_dir / "traj_data.json").write_text(json.dumps(data))
     return trial_dir
+
+
+def _write_frames(raw: Path, lows: list[dict]) -> list[dict]:
+    """Two 8 x 8 JPEG frames per low action (as ALFRED's smooth motion) and their `images` entries."""
+    from PIL import Image
+
+    raw.mkdir(exist_ok=True)
+    images, k = [], 0
+    for low_idx, low in enumerate(lows):
+        for _ in range(2):
+            Image.new("RGB", (8, 8), (k % 256, low_idx, 7)).save(raw / f"{k:09d}.jpg")
+            images.append({"high_idx": low["high_idx"], "image_name": f"{k:09d}.png", "low_idx": low_idx})
+            k += 1
+    return images
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -40,6 +41,21 @@ def _init_weights(cfg):
 COMMON = {"max_steps": 3, "learning_rate": 3e-3, "mixed_precision": "no", "model": {"use_map": False}}
 
 
+def _write_tiny_config(synth: Path, path: Path) -> Path:
+    """The tiny model's training config (no map, 8 frames, no logging) as a JSON file at `path`."""
+    settings = {"data_source": str(synth), "model": {**TINY_MODEL, "use_map": False}, "max_frames": 8,
+                "log_with": "none", "progress_bar": False, "save_steps": 0, "logging_steps": 1}  # fmt: skip
+    path.write_text(json.dumps(settings))
+    return path
+
+
+def _train_module_args(cfg_file: Path, output_dir: Path) -> list[str]:
+    """`-m liam_hf.train ...`: 3 end-to-end steps of micro-batch 2 in fp32, as each launcher runs them."""
+    return ["-m", "liam_hf.train", "--config", str(cfg_file), "--stage", "train", "--batch_size", "2",
+            "--max_steps", "3", "--learning_rate", "3e-3", "--mixed_precision", "no",
+            "--output_dir", str(output_dir)]  # fmt: skip
+
+
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
     """`torchrun` (and accelerate launch) with 2 processes (CPU, gloo) equal one process.
 
@@ -51,44 +67,10 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
     ):
         pytest.skip("torchrun not installed")
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
-    cfg_file = tmp_path / "tiny.json"
-    cfg_file.write_text(
-        json.dumps(
-            {
-                "data_source": str(synth),
-                "model": {**TINY_MODEL, "use_map": False},
-                "max_frames": 8,
-                "log_with": "none",
-                "progress_bar": False,
-                "save_steps": 0,
-                "logging_steps": 1,
-            }
-        )
-    )
+    cfg_file = _write_tiny_config(synth, tmp_path / "tiny.json")
     two = tmp_path / "two"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    cmd = [
-        torchrun,
-        "--standalone",
-        "--nproc_per_node",
-        "2",
-        "-m",
-        "liam_hf.train",
-        "--config",
-        str(cfg_file),
-        "--stage",
-        "train",
-        "--batch_size",
-        "2",
-        "--max_steps",
-        "3",
-        "--learning_rate",
-        "3e-3",
-        "--mixed_precision",
-        "no",
-        "--output_dir",
-        str(two),
-    ]
+    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", *_train_module_args(cfg_file, two)]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     one = train(
@@ -118,8 +100,7 @@ def test_torchrun_two_processes_equal_one(synth, tmp_path):
             "no",
             "--dynamo_backend",
             "no",
-            *cmd[cmd.index("-m") : -1],
-            str(acc),
+            *_train_module_args(cfg_file, acc),
         ]
         proc = subprocess.run(
             cmd_acc, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, check=False
