@@ -1,11 +1,12 @@
 """Does what runs before the agent section slow its cached step against the weight copy? One process.
 
 The full runs of `benchmarks/run.py` reported `agent.weight_read_ratio` 1.73 and 1.99 where runs of the agent
-section alone gave 1.12 to 1.35, and the full run's sections before it profile a training step with
-torch.profiler, count its FLOPs with FlopCounterMode and run full-size training steps at batch 16 (4 GB of
-allocations, then freed). This measures the ratio (`benchmarks.agent`: the cached step after 100 steps over
-copying the fusion part's weight bytes, interleaved) in rounds of one process, each after one of those, and
-twice after nothing, whose spread is the ratio's own on this host at this time.
+section alone gave 1.12 to 1.35, and the full run's train_step section before it counts FLOPs with
+FlopCounterMode and runs full-size training steps at batch 16 (4 GB of allocations, then freed);
+torch.profiler (`python -m benchmarks.train_step --profile`) was a suspect too. This measures the ratio
+(`benchmarks.agent`: the cached step after 100 steps over copying the fusion part's weight bytes,
+interleaved) in rounds of one process, each after one of those, and twice after nothing, whose spread is
+the ratio's own on this host at this time.
 
     python -m benchmarks.weight_read_drift [--repeats 20] [--json FILE]
 """
