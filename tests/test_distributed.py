@@ -50,10 +50,10 @@ def _write_tiny_config(synth: Path, path: Path) -> Path:
 
 
 def _train_module_args(cfg_file: Path, output_dir: Path) -> list[str]:
-    """`-m liam_hf.train ...`: 3 end-to-end steps of micro-batch 2 in fp32, as each launcher runs them."""
+    """`-m liam_hf.train ...`: COMMON's end-to-end steps at micro-batch 2, as each launcher runs them."""
     return ["-m", "liam_hf.train", "--config", str(cfg_file), "--stage", "train", "--batch_size", "2",
-            "--max_steps", "3", "--learning_rate", "3e-3", "--mixed_precision", "no",
-            "--output_dir", str(output_dir)]  # fmt: skip
+            "--max_steps", str(COMMON["max_steps"]), "--learning_rate", str(COMMON["learning_rate"]),
+            "--mixed_precision", COMMON["mixed_precision"], "--output_dir", str(output_dir)]  # fmt: skip
 
 
 def test_torchrun_two_processes_equal_one(synth, tmp_path):
