@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from liam_hf.processing.processing_liam import ACTION_TO_ID
 
-from liam_hf.evaluation.baselines import HistoryBaseline
+from liam_hf.evaluation.baselines import START, HistoryBaseline
 from liam_hf.evaluation.evaluate import baseline_metrics
 from liam_hf.evaluation.metrics import (
     action_metrics,
@@ -85,6 +85,49 @@ def test_kgram_backs_off_to_shorter_histories():
     assert b3.predict_next([PICK, MOVE]) == min(PICK, STOP)
     bigram = HistoryBaseline(1).fit(train)
     assert bigram.predict_next([LEFT, MOVE]) == min(PICK, STOP)  # bigram cannot tell the two apart
+
+
+def _brute_force_kgram(train: list[list[int]], order: int) -> dict[tuple[int, ...], dict[int, int]]:
+    """Counts of each (history, next action), each history cut from the START-padded whole prefix."""
+    counts: dict[tuple[int, ...], dict[int, int]] = {}
+    for seq in train:
+        for t, a in enumerate(seq):
+            padded = [START] * order + seq[:t]
+            for length in range(order + 1):
+                history = tuple(padded[len(padded) - length :]) if length else ()
+                counts.setdefault(history, {}).setdefault(a, 0)
+                counts[history][a] += 1
+    return counts
+
+
+def _brute_force_predict(counts: dict, order: int, history: list[int]) -> int:
+    padded = [START] * order + history
+    for length in range(order, -1, -1):
+        seen = counts.get(tuple(padded[len(padded) - length :]) if length else ())
+        if seen:
+            best = max(seen.values())
+            return min(a for a, c in seen.items() if c == best)
+    raise AssertionError
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_kgram_counts_and_predictions_equal_a_brute_force_count(order):
+    rng = np.random.default_rng(order)
+    train = [rng.integers(0, 4, rng.integers(0, 30)).tolist() for _ in range(40)] + [[MOVE]]
+    b = HistoryBaseline(order).fit(train)
+    expected = _brute_force_kgram(train, order)
+    assert {h: dict(c) for h, c in b.counts.items()} == expected
+    for seq in rng.integers(0, 5, (6, 25)).tolist():  # action 4 never seen in training: back-off
+        want = [_brute_force_predict(expected, order, seq[:t]) for t in range(len(seq))]
+        assert b.predict(seq) == want
+        assert [b.predict_next(np.asarray(seq[:t])) for t in range(len(seq))] == want
+
+
+def test_baseline_names_the_episode_and_step_of_an_action_id_out_of_range():
+    with pytest.raises(ValueError, match="train episode 1 step 2: action id 13 is not a real action"):
+        HistoryBaseline(2).fit([[MOVE], [MOVE, LEFT, 13]])
+    with pytest.raises(ValueError, match="train episode 0 step 0: action id -1 is not a real action"):
+        HistoryBaseline(1).fit([[-1, MOVE]])
 
 
 def test_baseline_errors():

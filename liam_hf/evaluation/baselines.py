@@ -43,38 +43,54 @@ class HistoryBaseline:
         """Key under which results are reported."""
         return "previous_action" if self.order == 1 else f"last_{self.order}_actions"
 
-    def _history(self, seq: Sequence[int], t: int, length: int) -> tuple[int, ...]:
-        padded = [START] * self.order + list(seq[:t])
-        return tuple(padded[len(padded) - length :]) if length else ()
+    def _padded(self, seq: Sequence[int]) -> tuple[int, ...]:
+        """`seq` after `order` START symbols.
+
+        The history of length L before step t is then the slice ``padded[t + order - L : t + order]``:
+        O(order) per step rather than a copy of the whole prefix (`python -m benchmarks.baseline_fit`).
+        """
+        return (START,) * self.order + tuple(seq)
 
     def fit(self, sequences: Iterable[Sequence[int | str]]) -> HistoryBaseline:
-        """Count every history length 0..order on the given episodes' action sequences."""
+        """Count every history length 0..order on the given episodes' action sequences.
+
+        An episode's (history, action) pairs are counted by `Counter.update` (in C), then grouped by history.
+        """
+        pairs: Counter = Counter()
         n = 0
         for e, seq in enumerate(sequences):
             ids = _ids(seq, f"train episode {e}")
-            for t, a in enumerate(ids):
-                if not 0 <= a < NUM_REAL_ACTIONS:
-                    raise ValueError(f"train episode {e} step {t}: action id {a} is not a real action")
-                for length in range(self.order + 1):
-                    self.counts[self._history(ids, t, length)][a] += 1
-                n += 1
+            if ids and not (0 <= min(ids) and max(ids) < NUM_REAL_ACTIONS):
+                t, a = next((t, a) for t, a in enumerate(ids) if not 0 <= a < NUM_REAL_ACTIONS)
+                raise ValueError(f"train episode {e} step {t}: action id {a} is not a real action")
+            padded, order = self._padded(ids), self.order
+            for length in range(order + 1):
+                histories = (padded[t + order - length : t + order] for t in range(len(ids)))
+                pairs.update(zip(histories, ids, strict=True))
+            n += len(ids)
         if n == 0:
             raise ValueError("cannot fit an action-history baseline on no actions")
+        for (history, action), count in pairs.items():
+            self.counts[history][action] += count
         self.fitted = True
         return self
 
     def predict_next(self, history: Sequence[int]) -> int:
         """Most likely next action after `history` (the actions so far), with back-off."""
+        padded = self._padded(history[max(0, len(history) - self.order) :])
+        return self._predict_at(padded, len(padded))
+
+    def _predict_at(self, padded: tuple[int, ...], end: int) -> int:
+        """The prediction from the actions before position `end` of a padded sequence (longest first)."""
         if not self.fitted:
             raise RuntimeError("fit the baseline first")
-        t = len(history)
         for length in range(self.order, -1, -1):
-            counter = self.counts.get(self._history(history, t, length))
+            counter = self.counts.get(padded[end - length : end])
             if counter:
                 return _argmax(counter)
         raise AssertionError("the empty history is always counted")
 
     def predict(self, sequence: Sequence[int | str]) -> list[int]:
         """Teacher-forced predictions: for each step t, the prediction from the true a_0..a_{t-1}."""
-        ids = _ids(sequence, "episode")
-        return [self.predict_next(ids[:t]) for t in range(len(ids))]
+        padded = self._padded(_ids(sequence, "episode"))
+        return [self._predict_at(padded, end) for end in range(self.order, len(padded))]
