@@ -1,9 +1,9 @@
 # liam demo: synthetic mini-ALFRED, a small random-init CLIP, both pre-training stages, end-to-end training,
 # evaluation against the action-history baselines (and the model without language / without vision). Offline.
 out: demo_out
-num_train: 320
+num_train: 640
 num_valid: 40
-num_floor_plans: 24
+num_floor_plans: 48
 seed: 0
 image_action_steps: 200
 triple_steps: 200

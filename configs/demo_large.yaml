@@ -1,4 +1,4 @@
-# liam demo at four times the trials and floor plans and three times the steps of configs/demo.yaml (about 11
+# liam demo at twice the trials and floor plans and three times the steps of configs/demo.yaml (about 11
 # minutes on 2 cores; benchmarks/BENCHMARKS.md, "A larger demo"): liam demo --config configs/demo_large.yaml
 out: demo_large_out
 num_train: 1280

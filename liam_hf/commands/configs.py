@@ -46,10 +46,10 @@ class DemoConfig:
     """`liam demo`: the whole pipeline offline on synthetic data with a small CLIP (docs/design.md 5.2)."""
 
     out: str = _help("demo folder (data, runs, results)", default="demo_out")
-    num_train: int = _help("synthetic training trajectories", default=320)
+    num_train: int = _help("synthetic training trajectories", default=640)
     num_valid: int = _help("synthetic trajectories per validation split", default=40)
     seed: int = _help("seed for data and training", default=0)
-    num_floor_plans: int = _help("synthetic floor plans of train / valid_seen", default=24)
+    num_floor_plans: int = _help("synthetic floor plans of train / valid_seen", default=48)
     image_action_steps: int = _help("image-action pre-training steps (64 pairs each)", default=200)
     triple_steps: int = _help("triple pre-training steps (3 episodes each)", default=200)
     train_steps: int = _help("end-to-end optimisation steps", default=2000)

@@ -22,7 +22,8 @@ import torch
 from PIL import Image
 
 #: Upper bound of the cached pixel values of one process (bytes); frames beyond it are preprocessed anew.
-#: The demo's 400 trials at 64 px (about 15,000 frames) take about 0.7 GiB; at 224 px about 1,800 frames fit.
+#: The demo's 720 trials at 64 px (27,621 frames, 48 KiB each) would take 1.3 GiB, so the last fifth of them
+#: is decoded again whenever it is read; at 224 px about 1,800 frames fit.
 MAX_CACHE_BYTES = 1 << 30
 
 
