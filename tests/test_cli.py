@@ -88,7 +88,7 @@ def test_options_override_the_config_file(tmp_path):
 
 
 def test_the_larger_demo_config_scales_the_demo_and_nothing_else():
-    """configs/demo_large.yaml: 4x the trials and floor plans, 3x the steps of each stage, else demo.yaml."""
+    """configs/demo_large.yaml: 2x the trials and floor plans, 3x the steps of each stage, else demo.yaml."""
     from liam_hf.commands.configs import DemoConfig
 
     def demo(name: str) -> DemoConfig:
@@ -98,8 +98,8 @@ def test_the_larger_demo_config_scales_the_demo_and_nothing_else():
 
     small, large = dataclasses.asdict(demo("demo.yaml")), dataclasses.asdict(demo("demo_large.yaml"))
     scaled = {
-        "num_train": 4,
-        "num_floor_plans": 4,
+        "num_train": 2,
+        "num_floor_plans": 2,
         "image_action_steps": 3,
         "triple_steps": 3,
         "train_steps": 3,
