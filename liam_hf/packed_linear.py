@@ -146,12 +146,12 @@ class PackedLinears(TorchFunctionMode):
     def image_features(self, model: nn.Module, pixel_values: torch.Tensor) -> torch.Tensor:
         """`model.get_image_features(pixel_values)` (fp32, no gradient) on packed weights.
 
-        For a class-token ViT the plain blocks run outside the mode (module docstring); any other tower runs
-        inside it as it is.
+        For a class-token ViT the plain blocks run outside the mode (module docstring); any other tower, and
+        any call with a gradient to compute, runs `get_image_features` inside the mode as it is.
         """
         visual = getattr(model.clip, "visual", None)
         fp32 = pixel_values.dtype == model.dtype == torch.float32
-        if visual is None or not fp32 or not reads_class_token_only(visual):
+        if visual is None or not fp32 or torch.is_grad_enabled() or not reads_class_token_only(visual):
             with self:
                 return model.get_image_features(pixel_values)
         model.check_pixel_values(pixel_values)

@@ -170,11 +170,11 @@ class _CountingPackedLinears(PackedLinears):
         return super().__torch_function__(func, types, args, kwargs)
 
 
-def _three_block_vit_model() -> LiamForActionPrediction:
+def _three_block_vit_model(**config: object) -> LiamForActionPrediction:
     vision_cfg = {"image_size": 32, "layers": 3, "width": 64, "patch_size": 8}  # 17 tokens a frame
     clip_config = {**tiny_liam_config().clip_model_config, "vision_cfg": vision_cfg}
     torch.manual_seed(0)
-    return LiamForActionPrediction(tiny_liam_config(clip_model_config=clip_config)).eval()
+    return LiamForActionPrediction(tiny_liam_config(clip_model_config=clip_config, **config)).eval()
 
 
 def test_image_features_equal_get_image_features_with_the_plain_blocks_outside_the_mode():
@@ -223,3 +223,11 @@ def test_plain_vit_block_accepts_only_what_the_packed_block_computes():
     head_scaled = ResidualAttentionBlock(64, 4).eval()
     head_scaled.attn.head_scale = torch.nn.Parameter(torch.ones(4, 1, 1))
     assert not plain_vit_block(head_scaled)
+
+
+def test_image_features_with_a_gradient_to_compute_are_get_image_features_bit_for_bit():
+    model = _three_block_vit_model(freeze_clip=False)  # a tower being trained: open_clip's own blocks
+    pixels = torch.randn(2, 3, 32, 32)
+    expected = model.get_image_features(pixels)
+    got = PackedLinears().image_features(model, pixels)
+    assert got.requires_grad and torch.equal(got, expected)
