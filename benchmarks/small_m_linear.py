@@ -1,15 +1,15 @@
 """fp32 linear layers at the agent's row counts: three kernels, with the weight in the CPU's cache and not.
 
 A cached agent step pushes 1 row (the map encoder's last linear) or 3 rows (the frame, action and map tokens
-of the step) through each linear of the fusion part, and its 127 MB of weights do not stay in the CPU's
-cache from one linear to the next. This times, for the full-size model's weight shapes,
-`torch.nn.functional.linear` (`x @ W^T`, MKL on x86), `W @ x^T` (what `LiamLinear` runs for up to
-`FEW_ROWS` rows on a CPU) and oneDNN's linear on prepacked weights, interleaved, as GB/s of weights read (a
-kernel that reads each weight once per call is at the machine's read bandwidth), with the largest difference
-of each output from torch's. "warm": ten calls in a row on the same weight; "cold": a 64 MB copy before each
-call pushes the weight out of the cache first, as in a cached step. Last, the full-size model's cached step
-after 100 steps (`benchmarks.agent`), interleaved with `LiamLinear` on its `W @ x^T` path and on
-`nn.Linear`'s: `step_ms` and `step_speedup`.
+of the step) through each linear of the fusion part, and its 127 MB of weights do not stay in the CPU's cache
+from one linear to the next. This times, for the full-size model's weight shapes, `torch.nn.functional.linear`
+(`x @ W^T`, MKL on x86), `W @ x^T` (what `LiamLinear` runs for up to `FEW_ROWS` rows on a CPU) and oneDNN's
+linear on prepacked weights (`PackedLinears.linear`), interleaved, as GB/s of weights read (a kernel that
+reads each weight once per call is at the machine's read bandwidth), with the largest difference of each
+output from torch's. "warm": ten calls in a row on the same weight; "cold": a 64 MB copy before each call
+pushes the weight out of the cache first, as in a cached step. Last, the full-size model's cached step after
+100 steps (`benchmarks.agent`), interleaved with `LiamLinear` on its `W @ x^T` path and on `nn.Linear`'s:
+`step_ms` and `step_speedup`.
 
     python -m benchmarks.small_m_linear [--repeats 50] [--json FILE]
 """
@@ -32,12 +32,22 @@ OTHERS = ("w_xt", "onednn")  # the kernels compared with torch's
 
 
 def kernels(weight: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> dict[str, Callable[[], Any]]:
-    """The three fp32 linear kernels on the same weight and input."""
-    packed = weight.to_mkldnn()
+    """The three fp32 linear kernels on the same weight and input.
+
+    "onednn" is `PackedLinears.linear`, the agent's image-tower kernel, on a weight packed for these rows.
+    """
+    from liam_hf.packed_linear import PackedLinears
+
+    packed = PackedLinears(min_rows=1)
+    packed.linear(x, weight, bias)
+    if len(packed) != 1:
+        raise RuntimeError(
+            f"PackedLinears did not pack the {tuple(weight.shape)} weight at {x.shape[0]} rows"
+        )
     return {
         "torch": lambda: torch.nn.functional.linear(x, weight, bias),
         "w_xt": lambda: torch.addmm(bias.unsqueeze(1), weight, x.t()).t(),
-        "onednn": lambda: torch._C._nn.mkldnn_linear(x.to_mkldnn(), packed, bias).to_dense(),
+        "onednn": lambda: packed.linear(x, weight, bias),
     }
 
 
