@@ -545,34 +545,57 @@ class LiamProcessor(ProcessorMixin):
 
         FloatTensor (N, 3, S, S), as open_clip's preprocess.
         """
+        resized = self.resize_images(frames, where)
+        if resized is not None:
+            return self.normalize_images(resized)
+        pils = self._pils(frames, where)
+        if not pils:
+            return self._no_frames(torch.float32)
+        return torch.stack([self.image_transform(img) for img in pils]).to(torch.float32)
+
+    def resize_images(self, frames: Sequence[Any], where: str = "frames") -> torch.Tensor | None:
+        """The frames after the transform's PIL steps (resize, crop, RGB): (N, 3, S, S) uint8, channels first.
+
+        `preprocess_images` is `normalize_images` of it, so a frame can be kept in a quarter of the bytes of
+        its pixel values. None when the transform does not end in open_clip's ToTensor + Normalize.
+        """
+        steps = list(getattr(self.image_transform, "transforms", []))
+        if [type(step).__name__ for step in steps[-2:]] != ["MaybeToTensor", "Normalize"]:
+            return None
+        pils = self._pils(frames, where)
+        if not pils:
+            return self._no_frames(torch.uint8)
+        arrays = []
+        for img in pils:
+            for step in steps[:-2]:
+                img = step(img)
+            arrays.append(np.asarray(img, dtype=np.uint8))
+        # the channels-first copy is made of the bytes: 2.6x faster than converting the strided float view
+        return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).contiguous()
+
+    def normalize_images(self, resized: torch.Tensor) -> torch.Tensor:
+        """`resize_images`'s uint8 frames as pixel values: float32 x / 255, (x - mean) / std in place.
+
+        The arithmetic of open_clip's ToTensor + Normalize, on the whole batch at once.
+        """
+        normalize = self.image_transform.transforms[-1]
+        mean = torch.as_tensor(normalize.mean, dtype=torch.float32)[None, :, None, None]
+        std = torch.as_tensor(normalize.std, dtype=torch.float32)[None, :, None, None]
+        return resized.to(torch.float32).div_(255).sub_(mean).div_(std)
+
+    def _no_frames(self, dtype: torch.dtype) -> torch.Tensor:
+        size = self.image_size if isinstance(self.image_size, list) else [self.image_size] * 2
+        return torch.zeros((0, 3, *size), dtype=dtype)
+
+    def _pils(self, frames: Sequence[Any], where: str) -> list[Image.Image]:
+        """The frames as PIL images; a single frame where a list is expected raises naming `where`."""
         if isinstance(frames, Image.Image) or (
             isinstance(frames, (np.ndarray, torch.Tensor)) and frames.ndim != 4
         ):
             raise TypeError(
                 f"{where} must be a list of frames (or a (N, H, W, 3) uint8 array), got {_describe(frames)}"
             )
-        pils = [self._to_pil(f, f"{where}[{i}]") for i, f in enumerate(frames)]
-        if not pils:
-            size = self.image_size if isinstance(self.image_size, list) else [self.image_size] * 2
-            return torch.zeros((0, 3, *size), dtype=torch.float32)
-        transform = self.image_transform
-        steps = list(getattr(transform, "transforms", []))
-        if [type(step).__name__ for step in steps[-2:]] == ["MaybeToTensor", "Normalize"]:
-            # Fast path, same arithmetic as open_clip's ToTensor + Normalize but on the whole batch at once:
-            # the PIL steps (resize, crop, RGB) per frame, then uint8 -> float / 255, (x - mean) / std. The
-            # channels-first copy is made of the bytes, and the float steps run in place on it: 2.6x faster
-            # than converting the strided view (0.09 against 0.25 s for 236 frames at 224 px, one thread).
-            pil_steps = steps[:-2]
-            arrays = []
-            for img in pils:
-                for step in pil_steps:
-                    img = step(img)
-                arrays.append(np.asarray(img, dtype=np.uint8))
-            x = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).contiguous().to(torch.float32)
-            mean = torch.as_tensor(steps[-1].mean, dtype=torch.float32)[None, :, None, None]
-            std = torch.as_tensor(steps[-1].std, dtype=torch.float32)[None, :, None, None]
-            return x.div_(255).sub_(mean).div_(std)
-        return torch.stack([transform(img) for img in pils]).to(torch.float32)
+        return [self._to_pil(f, f"{where}[{i}]") for i, f in enumerate(frames)]
 
     # -- actions, objects, maps -------------------------------------------------------------------
 

@@ -50,6 +50,30 @@ def test_cached_pixels_equal_the_processors(data) -> None:
     assert torch.equal(mixed[2], processor.preprocess_images([Image.new("RGB", (40, 30))])[0])
 
 
+def test_the_cache_keeps_frames_as_uint8_and_serves_the_processors_values(data) -> None:
+    """A quarter of the bytes of float pixel values, so the demo's 27,621 frames fit in the cache."""
+    processor, rows = data
+    frames = list(rows[0]["frames"][:4])
+    cache = PixelCache()
+    served = cache.pixels(processor, frames)
+    kept = list(cache.items.values())
+    assert all(px.dtype == torch.uint8 and px.shape == served.shape[1:] for px in kept)
+    assert cache.nbytes == served.numel()  # one byte per value
+    assert torch.equal(served, processor.preprocess_images([decode_frame(f) for f in frames]))
+    assert torch.equal(processor.normalize_images(torch.stack(kept)), served)
+
+
+def test_a_transform_without_a_uint8_stage_is_cached_as_pixel_values(data, monkeypatch) -> None:
+    processor, rows = data
+    frames = list(rows[0]["frames"][:3])
+    expected = processor.preprocess_images([decode_frame(f) for f in frames])
+    monkeypatch.setattr(type(processor), "resize_images", lambda self, frames, where="frames": None)
+    cache = PixelCache()
+    assert torch.equal(cache.pixels(processor, frames), expected)
+    assert torch.equal(cache.pixels(processor, frames[::-1]), expected.flip(0))
+    assert all(px.dtype == torch.float32 for px in cache.items.values())
+
+
 def test_parallel_decoding_equals_one_call_in_order(data, monkeypatch) -> None:
     """Chunks decoded on several threads give the processor's values of the whole list, in its order."""
     processor, rows = data
@@ -84,26 +108,26 @@ def test_a_bad_frame_in_a_parallel_chunk_raises_its_own_error(data) -> None:
         decode_and_preprocess(processor, frames)
 
 
-def _decode_in_child(processor, frames, queue) -> None:
-    queue.put(decode_and_preprocess(processor, frames).shape)
-
-
 def test_a_forked_worker_decodes_with_its_own_threads(data) -> None:
-    """A DataLoader worker forked after the parent decoded on threads decodes on threads of its own."""
-    import multiprocessing
+    """A DataLoader worker forked after the parent decoded on threads decodes on threads of its own.
+
+    A real worker: torch's worker loop runs one torch thread, without which libgomp hangs a forked child's
+    first parallel op whenever the parent ran one (any op, not only decoding).
+    """
+    from torch.utils.data import DataLoader
 
     processor, rows = data
     frames = list(rows[0]["frames"][:16])
-    expected = decode_and_preprocess(processor, frames).shape  # the parent has decoded on threads
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_decode_in_child, args=(processor, frames, queue))
-    child.start()
-    child.join(timeout=60)
-    alive = child.is_alive()
-    if alive:
-        child.kill()
-    assert not alive and child.exitcode == 0 and queue.get(timeout=5) == expected
+    expected = decode_and_preprocess(processor, frames)  # the parent has decoded on threads
+    loader = DataLoader(
+        [frames],
+        batch_size=None,
+        num_workers=1,
+        multiprocessing_context="fork",
+        collate_fn=lambda chunk: decode_and_preprocess(processor, chunk),
+        timeout=60,
+    )
+    assert torch.equal(next(iter(loader)), expected)
 
 
 def test_same_bytes_same_key_and_the_size_bound(data) -> None:

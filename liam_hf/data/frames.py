@@ -3,9 +3,11 @@
 Training and evaluation read the same frames many times (image-action pairs, triple episodes, the feature
 cache, evaluation and its ablations), and decoding a PNG and resizing it costs more than a small CLIP's
 forward pass. The preprocessing is per frame (resize, crop, normalise), so a frame's pixel values served
-from memory are the values ``processor.preprocess_images`` computes for it. Frames are keyed by their
-content (a hash of the PNG / JPEG bytes, or the file's path, size and modification time) and by the
-processor's image transform; the cache stops growing at ``MAX_CACHE_BYTES``.
+from memory are the values ``processor.preprocess_images`` computes for it. The cache keeps each frame as
+``processor.resize_images`` makes it (uint8, a quarter of the bytes of its float pixel values) and
+normalises on the way out. Frames are keyed by their content (a hash of the PNG / JPEG bytes, or the file's
+path, size and modification time) and by the processor's image transform; the cache stops growing at
+``MAX_CACHE_BYTES``.
 """
 
 from __future__ import annotations
@@ -21,9 +23,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-#: Upper bound of the cached pixel values of one process (bytes); frames beyond it are preprocessed anew.
-#: The demo's 720 trials at 64 px (27,621 frames, 48 KiB each) would take 1.3 GiB, so the last fifth of them
-#: is decoded again whenever it is read; at 224 px about 1,800 frames fit.
+#: Upper bound of the cached frames of one process (bytes); frames beyond it are preprocessed anew. The
+#: demo's 720 trials at 64 px (27,621 frames, 12 KiB each in uint8) take 324 MiB; at 224 px about 7,100
+#: frames fit (a quarter of that as float pixel values, which other transforms keep).
 MAX_CACHE_BYTES = 1 << 30
 
 
@@ -63,7 +65,10 @@ def frame_key(frame: Any) -> bytes | tuple | None:
 
 
 class PixelCache:
-    """Pixel values (3, S, S) per (image transform, frame content), up to ``max_bytes``."""
+    """Resized frames (3, S, S) per (image transform, frame content), up to ``max_bytes``.
+
+    uint8 as ``processor.resize_images`` makes them; float pixel values for transforms without that stage.
+    """
 
     def __init__(self, max_bytes: int = MAX_CACHE_BYTES) -> None:
         self.max_bytes = max_bytes
@@ -82,26 +87,38 @@ class PixelCache:
         out: list[torch.Tensor | None] = [None if k is None else self.items.get((transform, k)) for k in keys]
         missing = [i for i, x in enumerate(out) if x is None]
         if len(missing) == len(frames):  # nothing cached (or no frames): one batch, no copies
-            fresh = decode_and_preprocess(processor, frames)
+            fresh = decode_and_resize(processor, frames)
             self._store(transform, keys, range(len(frames)), fresh)
-            return fresh
+            return _finish(processor, fresh)
         if missing:
-            fresh = decode_and_preprocess(processor, [frames[i] for i in missing])
+            fresh = decode_and_resize(processor, [frames[i] for i in missing])
             self._store(transform, keys, missing, fresh)
             for i, px in zip(missing, fresh, strict=True):
                 out[i] = px
-        return torch.stack(out)  # type: ignore[arg-type]
+        return _finish(processor, torch.stack(out))  # type: ignore[arg-type]
 
-    def _store(self, transform: str, keys: list, which: Sequence[int], pixels: torch.Tensor) -> None:
-        for i, px in zip(which, pixels, strict=True):
+    def _store(self, transform: str, keys: list, which: Sequence[int], resized: torch.Tensor) -> None:
+        for i, px in zip(which, resized, strict=True):
             if keys[i] is not None and self.nbytes + px.nbytes <= self.max_bytes:
                 self.items[(transform, keys[i])] = px.clone()
                 self.nbytes += px.nbytes
 
 
-def _preprocess(processor: Any, images: list[Image.Image]) -> torch.Tensor:
+def _resize(processor: Any, images: list[Image.Image]) -> torch.Tensor:
+    """What the cache keeps of decoded frames: ``resize_images``'s uint8 (or float pixel values).
+
+    Float pixel values only for a transform without a uint8 stage.
+    """
+    resized = processor.resize_images(images)
+    if resized is not None:
+        return resized
     pixels = processor.preprocess_images(images)
     return pixels if isinstance(pixels, torch.Tensor) else torch.as_tensor(np.asarray(pixels))
+
+
+def _finish(processor: Any, resized: torch.Tensor) -> torch.Tensor:
+    """``_resize``'s output as pixel values (float32, normalised)."""
+    return processor.normalize_images(resized) if resized.dtype == torch.uint8 else resized
 
 
 #: Frames per thread below which decoding stays on the calling thread (the agent's one frame per step).
@@ -109,7 +126,12 @@ MIN_FRAMES_PER_THREAD = 4
 
 
 def decode_and_preprocess(processor: Any, frames: Sequence[Any]) -> torch.Tensor:
-    """``processor.preprocess_images`` of the decoded frames, (N, 3, S, S), in chunks on every core.
+    """``processor.preprocess_images`` of the decoded frames, (N, 3, S, S), decoded on every core."""
+    return _finish(processor, decode_and_resize(processor, frames))
+
+
+def decode_and_resize(processor: Any, frames: Sequence[Any]) -> torch.Tensor:
+    """``_resize`` of the decoded frames (uint8 where the transform allows), in chunks on every core.
 
     PNG / JPEG decoding and PIL resizing release the GIL, so chunks run in parallel threads. The
     preprocessing is per frame, so the values equal one call on the whole list.
@@ -121,11 +143,11 @@ def decode_and_preprocess(processor: Any, frames: Sequence[Any]) -> torch.Tensor
     """
     workers = min(os.cpu_count() or 1, len(frames) // MIN_FRAMES_PER_THREAD)
     if workers < 2:
-        return _preprocess(processor, [decode_frame(f) for f in frames])
+        return _resize(processor, [decode_frame(f) for f in frames])
     size = -(-len(frames) // workers)
     chunks = [frames[i : i + size] for i in range(0, len(frames), size)]
     with ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="liam-decode") as pool:
-        parts = list(pool.map(lambda chunk: _preprocess(processor, [decode_frame(f) for f in chunk]), chunks))
+        parts = list(pool.map(lambda chunk: _resize(processor, [decode_frame(f) for f in chunk]), chunks))
     return torch.cat(parts)
 
 
