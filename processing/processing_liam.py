@@ -559,15 +559,15 @@ class LiamProcessor(ProcessorMixin):
         `preprocess_images` is `normalize_images` of it, so a frame can be kept in a quarter of the bytes of
         its pixel values. None when the transform does not end in open_clip's ToTensor + Normalize.
         """
-        steps = list(getattr(self.image_transform, "transforms", []))
-        if [type(step).__name__ for step in steps[-2:]] != ["MaybeToTensor", "Normalize"]:
+        stages = self._uint8_stages()
+        if stages is None:
             return None
         pils = self._pils(frames, where)
         if not pils:
             return self._no_frames(torch.uint8)
         arrays = []
         for img in pils:
-            for step in steps[:-2]:
+            for step in stages[0]:
                 img = step(img)
             arrays.append(np.asarray(img, dtype=np.uint8))
         # the channels-first copy is made of the bytes: 2.6x faster than converting the strided float view
@@ -578,10 +578,24 @@ class LiamProcessor(ProcessorMixin):
 
         The arithmetic of open_clip's ToTensor + Normalize, on the whole batch at once.
         """
-        normalize = self.image_transform.transforms[-1]
+        stages = self._uint8_stages()
+        if stages is None:
+            raise ValueError("normalize_images: this processor's image transform has no uint8 stage")
+        if not isinstance(resized, torch.Tensor) or resized.dtype != torch.uint8 or resized.ndim != 4:
+            raise TypeError(
+                f"normalize_images expects resize_images' (N, 3, S, S) uint8 tensor, got {_describe(resized)}"
+            )
+        normalize = stages[1]
         mean = torch.as_tensor(normalize.mean, dtype=torch.float32)[None, :, None, None]
         std = torch.as_tensor(normalize.std, dtype=torch.float32)[None, :, None, None]
         return resized.to(torch.float32).div_(255).sub_(mean).div_(std)
+
+    def _uint8_stages(self) -> tuple[list[Any], Any] | None:
+        """(the transform's PIL steps, its Normalize) when it ends in ToTensor + Normalize, else None."""
+        steps = list(getattr(self.image_transform, "transforms", []))
+        if [type(step).__name__ for step in steps[-2:]] != ["MaybeToTensor", "Normalize"]:
+            return None
+        return steps[:-2], steps[-1]
 
     def _no_frames(self, dtype: torch.dtype) -> torch.Tensor:
         size = self.image_size if isinstance(self.image_size, list) else [self.image_size] * 2

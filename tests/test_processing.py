@@ -216,6 +216,17 @@ def test_images_equal_open_clip_preprocess_exactly(processor):
     assert torch.equal(processor.preprocess_images(frames), expected)
 
 
+def test_resized_uint8_frames_normalise_to_the_pixel_values(processor):
+    """`preprocess_images` is `normalize_images(resize_images(...))`: what the pixel cache relies on."""
+    frames = [Image.fromarray(_frame(300, 300, 7)), _frame(240, 320, 8)]
+    resized = processor.resize_images(frames)
+    assert resized.dtype == torch.uint8 and resized.shape == (2, 3, 224, 224)
+    assert torch.equal(processor.normalize_images(resized), processor.preprocess_images(frames))
+    assert processor.resize_images([]).shape == (0, 3, 224, 224)
+    with pytest.raises(TypeError, match=r"resize_images' \(N, 3, S, S\) uint8 tensor, got Tensor of shape"):
+        processor.normalize_images(resized.float())
+
+
 def test_image_settings_follow_the_open_clip_config():
     cfg = open_clip.get_model_config("ViT-B-32")
     cfg["vision_cfg"]["image_size"] = 64
