@@ -114,8 +114,8 @@ class Camera:
         return np.stack([u, v], axis=1)
 
 
-def _clip_near(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-space polygon (n, 3) against forward >= NEAR."""
+def _clip_near(poly: list[list[float]]) -> list[list[float]]:
+    """Sutherland-Hodgman clip of a camera-space polygon (n points of 3 floats) against forward >= NEAR."""
     out = []
     n = len(poly)
     for i in range(n):
@@ -125,8 +125,8 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
             out.append(a)
         if ina != inb:
             t = (NEAR - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.array(out) if out else np.zeros((0, 3))
+            out.append([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])])
+    return out
 
 
 def _shaded(color: Color, factor: float) -> Color:
@@ -176,22 +176,35 @@ class Painter:
         return cam, px
 
     def polygon_cam(self, cam: np.ndarray, px: np.ndarray, color: Color) -> None:
-        """Fill a polygon given by its camera and pixel coordinates (clipped at the near plane)."""
-        front = cam[:, 2] >= NEAR
-        if not front.any():
+        """Fill a polygon given by its camera and pixel coordinates (clipped at the near plane).
+
+        In plain Python floats: the same IEEE operations, in the same order, as numpy's on these few points.
+        """
+        depths = cam[:, 2].tolist()
+        front = [d >= NEAR for d in depths]
+        if not any(front):
             return
-        if not front.all():
-            cam = _clip_near(cam)
-            if len(cam) < 3:
-                return
-            px = self.camera.project(cam)
+        if all(front):
+            self._draw(px.ravel().tolist(), color)
+            return
+        clipped = _clip_near(cam.tolist())
+        if len(clipped) < 3:
+            return
+        half, focal = self.half, self.focal
+        flat = []
+        for x, y, z in clipped:
+            flat += [half + focal * x / z, half - focal * y / z]
+        self._draw(flat, color)
+
+    def _draw(self, flat: list[float], color: Color) -> None:
+        """Fill the polygon u0, v0, u1, v1, ... unless it lies off the frame (coordinates capped at 1e5)."""
         s = self.camera.size
-        lo, hi = px.min(axis=0), px.max(axis=0)
-        if hi[0] < 0 or hi[1] < 0 or lo[0] >= s or lo[1] >= s:
+        us, vs = flat[0::2], flat[1::2]
+        if max(us) < 0 or max(vs) < 0 or min(us) >= s or min(vs) >= s:
             return
-        if (np.abs(px) > 1e5).any():
-            px = np.clip(px, -1e5, 1e5)
-        self._fill(px.ravel().tolist(), color)
+        if max(abs(x) for x in flat) > 1e5:
+            flat = [min(max(x, -1e5), 1e5) for x in flat]
+        self._fill(flat, color)
 
     def _fill(self, flat: list[float], color: Color) -> None:
         """Fill the polygon u0, v0, u1, v1, ... (pixels) with a colour, as ``ImageDraw.polygon`` does."""
@@ -204,21 +217,13 @@ class Painter:
               pxa: np.ndarray, color: Color) -> None:  # fmt: skip
         """``polygon_cam`` of the corners ``idx`` of a shape whose depths ``z`` and pixels ``px`` are lists.
 
-        Corners all in front are tested and filled in plain Python (the same numbers and tests), others go
-        through ``polygon_cam`` (clipped at the near plane).
+        Corners all in front are filled from the lists, others go through ``polygon_cam`` (clipped).
         """
         if not (z[idx[0]] >= NEAR and z[idx[1]] >= NEAR and z[idx[2]] >= NEAR and z[idx[3]] >= NEAR):
             self.polygon_cam(cam[list(idx)], pxa[list(idx)], color)
             return
         a, b, c, d = px[idx[0]], px[idx[1]], px[idx[2]], px[idx[3]]
-        s = self.camera.size
-        us, vs = (a[0], b[0], c[0], d[0]), (a[1], b[1], c[1], d[1])
-        if max(us) < 0 or max(vs) < 0 or min(us) >= s or min(vs) >= s:
-            return
-        flat = [a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1]]
-        if max(abs(x) for x in flat) > 1e5:
-            flat = [min(max(x, -1e5), 1e5) for x in flat]
-        self._fill(flat, color)
+        self._draw([a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1]], color)
 
     def polygon(self, world: np.ndarray, color: Color) -> None:
         """Fill the polygon whose corners are the world points `world` (N, 3)."""
