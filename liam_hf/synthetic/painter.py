@@ -4,8 +4,9 @@ Renders the egocentric view of an agent in a box-shaped room full of axis-aligne
 (furniture, objects) with the conventions of AI2-THOR / ALFRED: y is up, rotation 0 faces +z and
 90 faces +x (RotateRight adds 90), a positive horizon looks down, 60 degree field of view, square
 300 x 300 frames, camera 1.55 m above the floor. Only numpy and PIL: faces are projected with numpy,
-clipped against the near plane and filled with PIL, far to near (painter's algorithm), which is
-exact for the non-intersecting convex boxes the generator makes and costs a few milliseconds a frame.
+clipped against the near plane (on plain floats: a few points each) and filled with PIL, far to near
+(painter's algorithm), which is exact for the non-intersecting convex boxes the generator makes and costs
+a few milliseconds a frame.
 """
 
 from __future__ import annotations
