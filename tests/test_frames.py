@@ -108,7 +108,7 @@ def test_a_bad_frame_in_a_parallel_chunk_raises_its_own_error(data) -> None:
         decode_and_preprocess(processor, frames)
 
 
-def test_a_forked_worker_decodes_with_its_own_threads(data) -> None:
+def test_a_forked_worker_decodes_with_its_own_threads(data, monkeypatch) -> None:
     """A DataLoader worker forked after the parent decoded on threads decodes on threads of its own.
 
     A real worker: torch's worker loop runs one torch thread, without which libgomp hangs a forked child's
@@ -118,16 +118,31 @@ def test_a_forked_worker_decodes_with_its_own_threads(data) -> None:
 
     processor, rows = data
     frames = list(rows[0]["frames"][:16])
+    monkeypatch.setattr(frames_module.os, "cpu_count", lambda: 2)  # decode on threads on any machine
     expected = decode_and_preprocess(processor, frames)  # the parent has decoded on threads
+    decode = frames_module.decode_frame
+
+    def spy(frame):
+        threads.add(threading.current_thread().name)
+        return decode(frame)
+
+    def collate(chunk):  # runs in the worker, with the worker's own copy of `threads`
+        threads.clear()
+        return decode_and_preprocess(processor, chunk), sorted(threads)
+
+    threads: set[str] = set()
+    monkeypatch.setattr(frames_module, "decode_frame", spy)
     loader = DataLoader(
         [frames],
         batch_size=None,
         num_workers=1,
         multiprocessing_context="fork",
-        collate_fn=lambda chunk: decode_and_preprocess(processor, chunk),
+        collate_fn=collate,
         timeout=60,
     )
-    assert torch.equal(next(iter(loader)), expected)
+    pixels, names = next(iter(loader))
+    assert torch.equal(pixels, expected)
+    assert len(names) == 2 and all(name.startswith("liam-decode") for name in names)
 
 
 def test_same_bytes_same_key_and_the_size_bound(data) -> None:

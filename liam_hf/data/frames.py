@@ -86,7 +86,7 @@ class PixelCache:
         keys = [frame_key(f) for f in frames]
         out: list[torch.Tensor | None] = [None if k is None else self.items.get((transform, k)) for k in keys]
         missing = [i for i, x in enumerate(out) if x is None]
-        if len(missing) == len(frames):  # nothing cached (or no frames): one batch, no copies
+        if len(missing) == len(frames):  # nothing cached (or no frames): one batch, nothing to stack
             fresh = decode_and_resize(processor, frames)
             self._store(transform, keys, range(len(frames)), fresh)
             return _finish(processor, fresh)
